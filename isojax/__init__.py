@@ -1,0 +1,27 @@
+"""isojax: unbiased sampling, integration and meshing of trilinear isosurfaces in JAX."""
+
+from . import examples
+from .integrate import Estimate, integrate
+from .io import load, load_raw
+from .sampling import RegionTable, SampleInfo, region_table, sample, sample_with_normals
+from .surface import EmptySurfaceError, Isosurface, isosurface
+from .volume import Volume
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Estimate",
+    "EmptySurfaceError",
+    "Isosurface",
+    "RegionTable",
+    "SampleInfo",
+    "Volume",
+    "examples",
+    "integrate",
+    "isosurface",
+    "load",
+    "load_raw",
+    "region_table",
+    "sample",
+    "sample_with_normals",
+]

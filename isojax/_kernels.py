@@ -1,0 +1,406 @@
+"""JAX kernels: per-cell proposal regions and the batched proposal step.
+
+Everything here is a pure function of arrays, jitted with the shape-setting
+arguments static and vmapped over cells or proposals. The public modules
+(`surface`, `sampling`, `integrate`) validate inputs and call these.
+
+Cell mathematics (DESIGN §2). A cell is an axis-aligned box with the 8 values
+of the trilinear interpolant at its corners, corner index ``dx + 2 dy + 4 dz``.
+For a chart along axis ``a`` write the cell-local coordinates as ``(u, v, t)``
+with ``t`` along ``a`` and ``(u, v)`` the other two axes in increasing order;
+then ``F - c = alpha(u, v) + t beta(u, v)`` with ``alpha``, ``beta`` bilinear,
+and the surface is the graph ``t = -alpha / beta`` over the chart's domain
+``{(u, v) : 0 <= -alpha/beta < 1}``. One *region* is a rectangle of ``(u, v)``
+from which proposals are drawn uniformly; a row of the region table stores the
+bilinear coefficients of ``alpha`` and ``beta`` re-parameterised over that
+rectangle, so a proposal needs one gathered row and no permutation:
+
+    row = [a0 a1 a2 a3 | b0 b1 b2 b3 | ou su ov sv ot st | bound axis]
+
+with ``alpha(xi, eta) = a0 + a1 xi + a2 eta + a3 xi eta`` for
+``(xi, eta) in [0, 1)^2``, world coordinates ``ou + su xi``, ``ov + sv eta``,
+``ot + st t``, and ``bound`` an upper bound of the rejection density over the
+region.
+
+Partition of unity (Algorithm 1). ``weights="continuous"`` uses
+``phi_i = |n_i| / sum_j |n_j|`` so that ``phi_i / |n_i| = 1 / |n|_1 <= 1``;
+``weights="step"`` is the paper's ``gamma`` with threshold ``1/sqrt(3)`` and
+bound ``sqrt(3)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROW = 16
+_INV_SQRT3 = 1.0 / math.sqrt(3.0)
+# (u, v, t) axes for each chart axis a, and the transpose of the 2x2x2 corner
+# block that puts them in that order
+_UVT = ((1, 2, 0), (0, 2, 1), (0, 1, 2))
+
+REGIONS = ("face", "bbox", "tiles")
+WEIGHTS = ("continuous", "step")
+
+
+# --------------------------------------------------------------------------
+# random bits: a counter-based hash (pcg4d, Jarzynski & Olano 2020, JCGT 9(3))
+# --------------------------------------------------------------------------
+def _pcg4d(x, y, z, w):
+    m = jnp.uint32(1664525)
+    a = jnp.uint32(1013904223)
+    x = x * m + a
+    y = y * m + a
+    z = z * m + a
+    w = w * m + a
+    x = x + y * w
+    y = y + z * x
+    z = z + x * y
+    w = w + y * z
+    s = jnp.uint32(16)
+    x = x ^ (x >> s)
+    y = y ^ (y >> s)
+    z = z ^ (z >> s)
+    w = w ^ (w >> s)
+    x = x + y * w
+    y = y + z * x
+    z = z + x * y
+    w = w + y * z
+    return x, y, z, w
+
+
+def _unit(bits):
+    """uint32 -> float32 uniform on [0, 1) with 24 random bits."""
+    return (bits >> jnp.uint32(8)).astype(jnp.float32) * jnp.float32(2.0**-24)
+
+
+def proposal_bits(seeds, lo, hi):
+    """Eight independent 32-bit words for proposal number ``hi * 2**32 + lo``."""
+    a = _pcg4d(lo, hi, jnp.broadcast_to(seeds[0], lo.shape), jnp.broadcast_to(seeds[1], lo.shape))
+    b = _pcg4d(
+        lo ^ seeds[4], hi, jnp.broadcast_to(seeds[2], lo.shape), jnp.broadcast_to(seeds[3], lo.shape)
+    )
+    return a + b
+
+
+def seeds_from_key(key) -> jax.Array:
+    """Five uint32 seed words drawn from a JAX key (one threefry call)."""
+    return jax.random.bits(key, (5,), jnp.uint32)
+
+
+# --------------------------------------------------------------------------
+# per-cell charts and regions
+# --------------------------------------------------------------------------
+def _bilinear_coeffs(f00, f10, f01, f11):
+    return f00, f10 - f00, f01 - f00, f11 - f10 - f01 + f00
+
+
+def _eval_bilinear(c, u, v):
+    return c[0] + c[1] * u + c[2] * v + c[3] * u * v
+
+
+def _chart(corners, origin, size, a):
+    """Coefficients of alpha, beta over the cell's (u, v) square for chart axis a."""
+    block = corners.reshape(2, 2, 2, order="F")  # block[dx, dy, dz]
+    f = jnp.transpose(block, _UVT[a])  # f[iu, iv, it]
+    al = _bilinear_coeffs(f[0, 0, 0], f[1, 0, 0], f[0, 1, 0], f[1, 1, 0])
+    top = _bilinear_coeffs(f[0, 0, 1], f[1, 0, 1], f[0, 1, 1], f[1, 1, 1])
+    be = tuple(t - s for t, s in zip(top, al, strict=True))
+    ax = _UVT[a]
+    o = jnp.stack([origin[ax[0]], origin[ax[1]], origin[a]])
+    h = jnp.stack([size[ax[0]], size[ax[1]], size[a]])
+    return f, al, be, o, h
+
+
+def _edge_bbox(f):
+    """Bounding box (u0, u1, v0, v1) of the chart's domain from the edge crossings."""
+    pts_u, pts_v, ok = [], [], []
+
+    def cross(f0, f1):
+        d = f1 - f0
+        straddle = (f0 * f1 <= 0) & (d != 0)
+        s = jnp.where(d == 0, 1.0, d)
+        x = jnp.clip(-f0 / s, 0.0, 1.0)
+        both = (f0 == 0) & (f1 == 0)  # whole edge on the surface
+        return x, straddle, both
+
+    for iv in (0, 1):
+        for it in (0, 1):  # edges along u
+            x, s, b = cross(f[0, iv, it], f[1, iv, it])
+            pts_u += [x, jnp.float32(0.0), jnp.float32(1.0)]
+            pts_v += [jnp.float32(iv)] * 3
+            ok += [s, b, b]
+    for iu in (0, 1):
+        for it in (0, 1):  # edges along v
+            x, s, b = cross(f[iu, 0, it], f[iu, 1, it])
+            pts_u += [jnp.float32(iu)] * 3
+            pts_v += [x, jnp.float32(0.0), jnp.float32(1.0)]
+            ok += [s, b, b]
+    for iu in (0, 1):
+        for iv in (0, 1):  # edges along t project to the face corner
+            f0, f1 = f[iu, iv, 0], f[iu, iv, 1]
+            pts_u.append(jnp.float32(iu))
+            pts_v.append(jnp.float32(iv))
+            ok.append(f0 * f1 <= 0)
+    pu, pv, ok = jnp.stack(pts_u), jnp.stack(pts_v), jnp.stack(ok)
+    big = jnp.float32(2.0)
+    u0 = jnp.min(jnp.where(ok, pu, big))
+    u1 = jnp.max(jnp.where(ok, pu, -big))
+    v0 = jnp.min(jnp.where(ok, pv, big))
+    v1 = jnp.max(jnp.where(ok, pv, -big))
+    # float error in the crossings must never make the box too tight
+    pad = jnp.float32(1e-5)
+    return (
+        jnp.clip(u0 - pad, 0.0, 1.0),
+        jnp.clip(u1 + pad, 0.0, 1.0),
+        jnp.clip(v0 - pad, 0.0, 1.0),
+        jnp.clip(v1 + pad, 0.0, 1.0),
+        jnp.any(ok),
+    )
+
+
+def _abs_range(vals):
+    lo, hi = jnp.min(vals), jnp.max(vals)
+    alo = jnp.where((lo <= 0) & (hi >= 0), 0.0, jnp.minimum(jnp.abs(lo), jnp.abs(hi)))
+    return alo, jnp.maximum(jnp.abs(lo), jnp.abs(hi))
+
+
+def _region_bound(al, be, h, u0, u1, v0, v1, weights):
+    """Upper bound of phi_t/|n_t| over the box [u0,u1]x[v0,v1]x[0,1], and activity."""
+    us = jnp.stack([u0, u1, u0, u1])
+    vs = jnp.stack([v0, v0, v1, v1])
+    ts = jnp.array([0.0, 0.0, 1.0, 1.0], jnp.float32)
+    two_v = jnp.stack([v0, v1, v0, v1])
+    two_u = jnp.stack([u0, u1, u0, u1])
+    # F_u is bilinear in (v, t), F_v in (u, t), F_t = beta in (u, v): corners suffice
+    fu = (al[1] + al[3] * two_v) + ts * (be[1] + be[3] * two_v)
+    fv = (al[2] + al[3] * two_u) + ts * (be[2] + be[3] * two_u)
+    ft = _eval_bilinear(be, us, vs)
+    lo_u, hi_u = _abs_range(fu / h[0])
+    lo_v, hi_v = _abs_range(fv / h[1])
+    lo_t, hi_t = _abs_range(ft / h[2])
+    norm_hi = jnp.sqrt(hi_u**2 + hi_v**2 + hi_t**2)
+    norm_lo = jnp.sqrt(lo_u**2 + lo_v**2 + lo_t**2)
+    safe_hi = jnp.where(norm_hi > 0, norm_hi, 1.0)
+    if weights == "continuous":
+        ratio = jnp.where(norm_hi > 0, (lo_u + lo_v + lo_t) / safe_hi, 1.0)
+        return 1.0 / jnp.maximum(ratio, 1.0), jnp.bool_(True)
+    n_lo = jnp.where(norm_hi > 0, lo_t / safe_hi, 0.0)
+    n_hi = jnp.where(norm_lo > 0, hi_t / jnp.where(norm_lo > 0, norm_lo, 1.0), 1.0)
+    bound = 1.0 / jnp.maximum(n_lo, _INV_SQRT3)
+    return bound, n_hi >= _INV_SQRT3 * (1.0 - 1e-5)
+
+
+def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
+    f, al, be, o, h = _chart(corners, origin, size, a)
+    if regions == "face":
+        u0 = v0 = jnp.zeros((1,), jnp.float32)
+        u1 = v1 = jnp.ones((1,), jnp.float32)
+        ok = jnp.ones((1,), bool)
+        bound = jnp.full((1,), 1.0 if weights == "continuous" else math.sqrt(3.0), jnp.float32)
+    else:
+        bu0, bu1, bv0, bv1, has = _edge_bbox(f)
+        k = 1 if regions == "bbox" else tiles
+        g = jnp.arange(k, dtype=jnp.float32) / k
+        gu0, gv0 = jnp.meshgrid(g, g, indexing="ij")
+        gu0, gv0 = gu0.ravel(), gv0.ravel()
+        u0 = jnp.maximum(gu0, bu0)
+        u1 = jnp.minimum(gu0 + 1.0 / k, bu1)
+        v0 = jnp.maximum(gv0, bv0)
+        v1 = jnp.minimum(gv0 + 1.0 / k, bv1)
+        ok = has & (u1 > u0) & (v1 > v0)
+        if regions == "tiles":
+            # keep a tile only where tile x [0, 1] can hold a root (corner test)
+            cs = []
+            for uu in (u0, u1):
+                for vv in (v0, v1):
+                    a_ = _eval_bilinear(al, uu, vv)
+                    cs += [a_, a_ + _eval_bilinear(be, uu, vv)]
+            cs = jnp.stack(cs)
+            ok = ok & (jnp.min(cs, axis=0) <= 0) & (jnp.max(cs, axis=0) >= 0)
+        bound, active = jax.vmap(
+            lambda a0, a1, b0, b1: _region_bound(al, be, h, a0, a1, b0, b1, weights)
+        )(u0, u1, v0, v1)
+        ok = ok & active
+    du, dv = u1 - u0, v1 - v0
+    # alpha and beta re-parameterised over the region (bilinear restricts to bilinear)
+    ra = _bilinear_coeffs(
+        _eval_bilinear(al, u0, v0),
+        _eval_bilinear(al, u1, v0),
+        _eval_bilinear(al, u0, v1),
+        _eval_bilinear(al, u1, v1),
+    )
+    rb = _bilinear_coeffs(
+        _eval_bilinear(be, u0, v0),
+        _eval_bilinear(be, u1, v0),
+        _eval_bilinear(be, u0, v1),
+        _eval_bilinear(be, u1, v1),
+    )
+    n = u0.shape[0]
+    rows = jnp.stack(
+        [*ra, *rb]
+        + [o[0] + h[0] * u0, h[0] * du, o[1] + h[1] * v0, h[1] * dv]
+        + [jnp.broadcast_to(o[2], (n,)), jnp.broadcast_to(h[2], (n,))]
+        + [bound, jnp.full((n,), float(a), jnp.float32)],
+        axis=-1,
+    ).astype(jnp.float32)
+    area = h[0] * h[1] * du * dv
+    weight = jnp.where(ok, area * bound, 0.0)
+    return rows, weight, jnp.where(ok, area, 0.0)
+
+
+def regions_per_cell(regions: str, tiles: int) -> int:
+    return 3 * (1 if regions in ("face", "bbox") else tiles * tiles)
+
+
+@functools.partial(jax.jit, static_argnames=("regions", "tiles", "weights"))
+def cell_regions(corners, origin, size, level, valid, *, regions, tiles, weights):
+    """Region rows for a batch of cells.
+
+    corners (M, 8), origin (M, 3), size (M, 3), level (), valid (M,) ->
+    rows (M, K, 16), weight (M, K) = area * bound (0 where empty), area (M, K),
+    with K = regions_per_cell(regions, tiles).
+    """
+    c = (corners - level).astype(jnp.float32)
+
+    def one(cc, oo, ss):
+        out = [_rows_for_chart(cc, oo, ss, a, regions, tiles, weights) for a in range(3)]
+        return tuple(jnp.concatenate(parts, axis=0) for parts in zip(*out, strict=True))
+
+    rows, weight, area = jax.vmap(one)(c, origin.astype(jnp.float32), size.astype(jnp.float32))
+    weight = jnp.where(valid[:, None], weight, 0.0)
+    area = jnp.where(valid[:, None], area, 0.0)
+    return rows, weight, area
+
+
+# --------------------------------------------------------------------------
+# evaluation of a proposal
+# --------------------------------------------------------------------------
+def _permute_back(axis, pu, pv, pt):
+    """(u, v, t) components -> (x, y, z) for chart axis ``axis`` (0, 1 or 2)."""
+    x = jnp.where(axis == 0, pt, pu)
+    y = jnp.where(axis == 0, pu, jnp.where(axis == 1, pt, pv))
+    z = jnp.where(axis == 2, pt, pv)
+    return jnp.stack([x, y, z], axis=-1)
+
+
+def evaluate(row, xi, eta, weights):
+    """Point, unit normal, in-cell flag and ``phi_t / |n_t|`` for proposals (xi, eta).
+
+    row (..., 16), xi, eta (...) -> point (..., 3), normal (..., 3), inside (...),
+    w (...). ``w`` is 0 outside the cell; masking happens before every division.
+    """
+    a0, a1, a2, a3, b0, b1, b2, b3 = (row[..., i] for i in range(8))
+    ou, su, ov, sv, ot, st = (row[..., 8 + i] for i in range(6))
+    axis = row[..., 15]
+    al = a0 + a1 * xi + a2 * eta + a3 * xi * eta
+    be = b0 + b1 * xi + b2 * eta + b3 * xi * eta
+    nz = be != 0
+    t = jnp.where(nz, -al / jnp.where(nz, be, 1.0), 2.0)
+    inside = nz & (t >= 0) & (t < 1)
+    t = jnp.where(inside, t, 0.5)
+    fx = a1 + a3 * eta + t * (b1 + b3 * eta)
+    fy = a2 + a3 * xi + t * (b2 + b3 * xi)
+    ok = inside & (su > 0) & (sv > 0)
+    gu = jnp.where(ok, fx / jnp.where(ok, su, 1.0), 0.0)
+    gv = jnp.where(ok, fy / jnp.where(ok, sv, 1.0), 0.0)
+    gt = jnp.where(ok, be / st, 0.0)
+    n2 = jnp.sqrt(gu * gu + gv * gv + gt * gt)
+    good = ok & (n2 > 0)
+    inv = jnp.where(good, 1.0 / jnp.where(good, n2, 1.0), 0.0)
+    nu, nv, nt = gu * inv, gv * inv, gt * inv
+    anu, anv, ant = jnp.abs(nu), jnp.abs(nv), jnp.abs(nt)
+    if weights == "continuous":
+        n1 = anu + anv + ant
+        w = jnp.where(good, 1.0 / jnp.where(good, n1, 1.0), 0.0)
+    else:
+        thr = jnp.float32(_INV_SQRT3)
+        act = [(x >= thr).astype(jnp.float32) for x in (anu, anv, ant)]
+        cnt = act[0] + act[1] + act[2]
+        on = good & (act[2] > 0)
+        w = jnp.where(on, 1.0 / jnp.where(on, ant * cnt, 1.0), 0.0)
+    point = _permute_back(axis, ou + su * xi, ov + sv * eta, ot + st * t)
+    normal = _permute_back(axis, nu, nv, nt)
+    return point, normal, good, w
+
+
+def _density_values(density, point):
+    if density is None:
+        return jnp.ones(point.shape[:-1], jnp.float32), jnp.bool_(False)
+    phi = jax.vmap(density)(point.reshape(-1, 3)).reshape(point.shape[:-1])
+    phi = jnp.asarray(phi, jnp.float32)
+    bad = jnp.any(~((phi >= 0) & (phi <= 1)))
+    return phi, bad
+
+
+@functools.partial(
+    jax.jit, static_argnames=("batch", "log2_slots", "weights", "density", "normals")
+)
+def propose_batch(
+    rows,
+    prob,
+    alias,
+    seeds,
+    start_lo,
+    start_hi,
+    *,
+    batch,
+    log2_slots,
+    weights,
+    density=None,
+    normals=True,
+):
+    """One batch of i.i.d. proposals, accepted ones compacted to the front.
+
+    Proposal ``j`` (global index ``start + lane``) depends on ``j`` and the seeds
+    only, so results do not depend on the batch size. Returns points (batch, 3),
+    normals (batch, 3) (zeros if ``normals=False``), the number accepted, the
+    lane codes (0 out of cell, 1 rejected, 2 accepted) and a flag that the
+    density left [0, 1].
+    """
+    lane = jnp.arange(batch, dtype=jnp.uint32)
+    lo = start_lo + lane
+    hi = start_hi + (lo < start_lo).astype(jnp.uint32)
+    w0, w1, w2, w3, w4, _, _, _ = proposal_bits(seeds, lo, hi)
+    slot = (w0 >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
+    keep = _unit(w1) < prob[slot]
+    region = jnp.where(keep, slot, alias[slot])
+    row = rows[region]
+    point, normal, inside, w = evaluate(row, _unit(w2), _unit(w3), weights)
+    phi, bad = _density_values(density, point)
+    acc = inside & (_unit(w4) * row[:, 14] < w * phi)
+    codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
+    count = jnp.sum(acc, dtype=jnp.int32)
+    dest = jnp.where(acc, jnp.cumsum(acc, dtype=jnp.int32) - 1, batch)
+    pts = jnp.zeros((batch, 3), jnp.float32).at[dest].set(point, mode="drop")
+    if normals:
+        nrm = jnp.zeros((batch, 3), jnp.float32).at[dest].set(normal, mode="drop")
+    else:
+        nrm = jnp.zeros((0, 3), jnp.float32)
+    return pts, nrm, count, codes, bad & jnp.any(inside)
+
+
+@functools.partial(jax.jit, static_argnames=("weights", "density", "normals"))
+def propose_given(rows, region, seeds, start_lo, *, weights, density=None, normals=True):
+    """Proposals in given regions (stratified mode): one per entry of ``region``."""
+    batch = region.shape[0]
+    lane = jnp.arange(batch, dtype=jnp.uint32)
+    lo = start_lo + lane
+    hi = jnp.zeros_like(lo) + (lo < start_lo).astype(jnp.uint32) + jnp.uint32(0x9E3779B9)
+    w0, w1, w2, w3, _, _, _, _ = proposal_bits(seeds, lo, hi)
+    row = rows[region]
+    point, normal, inside, w = evaluate(row, _unit(w0), _unit(w1), weights)
+    phi, bad = _density_values(density, point)
+    valid = region >= 0
+    inside = inside & valid
+    acc = inside & (_unit(w2) * row[:, 14] < w * phi)
+    codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
+    return point, normal, codes, bad & jnp.any(inside)
+
+
+def to_numpy(x) -> np.ndarray:
+    return np.asarray(jax.device_get(x))

@@ -1,0 +1,140 @@
+"""Scalar volumes on a regular grid and the paper's normalised unit.
+
+A :class:`Volume` is a 3-D array of samples ``values[i, j, k]`` at the world
+positions ``origin + (i, j, k) * spacing`` (x first, as NRRD and NIfTI store
+them). Between samples the field is the trilinear interpolant.
+
+The paper quotes every radius in a *normalised* unit in which the longest edge
+of the volume's bounding box is 1. :meth:`Volume.to_unit` and
+:meth:`Volume.to_world` convert points both ways, and :meth:`Volume.normalized`
+returns the same field re-expressed in that unit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Volume"]
+
+
+def _as_triple(name: str, x, *, positive: bool) -> np.ndarray:
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name} must be 3 numbers, got {x!r}") from e
+    if arr.ndim == 0:
+        arr = np.full(3, float(arr))
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must have 3 entries (x, y, z), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    if positive and np.any(arr <= 0):
+        raise ValueError(f"{name} must be positive in every axis, got {arr.tolist()}")
+    return arr
+
+
+def _check_values(values):
+    if isinstance(values, jax.core.Tracer):
+        # traced under jit/vmap: shape and dtype can be checked, values cannot
+        if values.ndim != 3 or min(values.shape) < 2:
+            raise ValueError(f"volume values must be a 3-D array with >= 2 samples per axis, "
+                             f"got shape {values.shape}")
+        if not (jnp.issubdtype(values.dtype, jnp.integer)
+                or jnp.issubdtype(values.dtype, jnp.floating)):
+            raise TypeError(f"volume values must be real numbers, got dtype {values.dtype}")
+        return values
+    arr = np.asarray(values)
+    if arr.dtype == object or not (
+        np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+    ):
+        raise TypeError(
+            f"volume values must be a real integer or floating-point array, got dtype {arr.dtype}"
+        )
+    if arr.ndim != 3:
+        raise ValueError(f"volume values must be a 3-D array, got {arr.ndim}-D shape {arr.shape}")
+    if min(arr.shape) < 2:
+        raise ValueError(
+            f"volume needs at least 2 samples along every axis to have cells, got shape {arr.shape}"
+        )
+    if np.issubdtype(arr.dtype, np.floating):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"volume values contain {int(bad.sum())} NaN/inf entries (first at index {idx}); "
+                "replace them (e.g. np.nan_to_num) before extracting an isosurface"
+            )
+    return arr
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Volume:
+    """Samples of a scalar field on a regular, axis-aligned grid.
+
+    Parameters
+    ----------
+    values : (nx, ny, nz) array of integers or floats
+        ``values[i, j, k]`` is the field at ``origin + (i, j, k) * spacing``.
+        NaN or inf are rejected.
+    spacing : 3 positive floats, or one
+        Voxel size along x, y, z in world units (e.g. mm). Anisotropic spacing is
+        handled exactly.
+    origin : 3 floats
+        World position of sample ``(0, 0, 0)``.
+
+    >>> import numpy as np, isojax
+    >>> vol = isojax.Volume(np.zeros((5, 4, 3)), spacing=(1.0, 2.0, 0.5))
+    >>> vol.extent.tolist(), vol.scale
+    ([4.0, 6.0, 1.0], 6.0)
+    """
+
+    values: np.ndarray
+    spacing: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
+    origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        object.__setattr__(self, "values", _check_values(self.values))
+        object.__setattr__(self, "spacing", _as_triple("spacing", self.spacing, positive=True))
+        object.__setattr__(self, "origin", _as_triple("origin", self.origin, positive=False))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(s) for s in self.values.shape)
+
+    @property
+    def extent(self) -> np.ndarray:
+        """Edge lengths ``(shape - 1) * spacing`` of the bounding box, world units."""
+        return (np.asarray(self.shape) - 1) * self.spacing
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """``(2, 3)`` array: the bounding box's min and max corners, world units."""
+        return np.stack([self.origin, self.origin + self.extent])
+
+    @property
+    def scale(self) -> float:
+        """Longest bounding-box edge in world units: one normalised unit."""
+        return float(self.extent.max())
+
+    def to_unit(self, points) -> np.ndarray:
+        """World points ``(..., 3)`` to the normalised unit (box at 0, longest edge 1)."""
+        return (np.asarray(points, dtype=np.float64) - self.origin) / self.scale
+
+    def to_world(self, points) -> np.ndarray:
+        """Normalised points ``(..., 3)`` back to world coordinates."""
+        return np.asarray(points, dtype=np.float64) * self.scale + self.origin
+
+    def normalized(self) -> Volume:
+        """The same field with origin 0 and the longest bounding-box edge 1."""
+        return Volume(self.values, spacing=self.spacing / self.scale, origin=np.zeros(3))
+
+    def value_range(self) -> tuple[float, float]:
+        return float(self.values.min()), float(self.values.max())
+
+    def __repr__(self) -> str:
+        sp = ", ".join(f"{s:g}" for s in self.spacing)
+        return f"Volume(shape={self.shape}, dtype={self.values.dtype}, spacing=({sp}))"
