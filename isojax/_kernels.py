@@ -285,18 +285,19 @@ def _permute_back(axis, pu, pv, pt):
     x = jnp.where(axis == 0, pt, pu)
     y = jnp.where(axis == 0, pu, jnp.where(axis == 1, pt, pv))
     z = jnp.where(axis == 2, pt, pv)
-    return jnp.stack([x, y, z], axis=-1)
+    return x, y, z
 
 
-def evaluate(row, xi, eta, weights):
+def evaluate(cols, xi, eta, weights):
     """Point, unit normal, in-cell flag and ``phi_t / |n_t|`` for proposals (xi, eta).
 
-    row (..., 16), xi, eta (...) -> point (..., 3), normal (..., 3), inside (...),
-    w (...). ``w`` is 0 outside the cell; masking happens before every division.
+    cols: the 16 row entries, each (...) (columns of the region table gathered
+    per proposal); xi, eta (...) -> point (3 arrays), normal (3 arrays), inside,
+    w (each (...)). ``w`` is 0 outside the cell; every division is masked first.
     """
-    a0, a1, a2, a3, b0, b1, b2, b3 = (row[..., i] for i in range(8))
-    ou, su, ov, sv, ot, st = (row[..., 8 + i] for i in range(6))
-    axis = row[..., 15]
+    a0, a1, a2, a3, b0, b1, b2, b3 = cols[:8]
+    ou, su, ov, sv, ot, st = cols[8:14]
+    axis = cols[15]
     al = a0 + a1 * xi + a2 * eta + a3 * xi * eta
     be = b0 + b1 * xi + b2 * eta + b3 * xi * eta
     nz = be != 0
@@ -329,19 +330,18 @@ def evaluate(row, xi, eta, weights):
 
 
 def _density_values(density, point):
+    """The user's density at the proposals, or None (checked on the host)."""
     if density is None:
-        return jnp.ones(point.shape[:-1], jnp.float32), jnp.bool_(False)
-    phi = jax.vmap(density)(point.reshape(-1, 3)).reshape(point.shape[:-1])
-    phi = jnp.asarray(phi, jnp.float32)
-    bad = jnp.any(~((phi >= 0) & (phi <= 1)))
-    return phi, bad
+        return None
+    p = jnp.stack([c.ravel() for c in point], axis=1)
+    return jnp.asarray(jax.vmap(density)(p), jnp.float32).reshape(point[0].shape)
 
 
 @functools.partial(
     jax.jit, static_argnames=("batch", "log2_slots", "weights", "density", "normals")
 )
 def propose_batch(
-    rows,
+    cols,
     prob,
     alias,
     seeds,
@@ -354,52 +354,48 @@ def propose_batch(
     density=None,
     normals=True,
 ):
-    """One batch of i.i.d. proposals, accepted ones compacted to the front.
+    """One batch of i.i.d. proposals.
 
     Proposal ``j`` (global index ``start + lane``) depends on ``j`` and the seeds
-    only, so results do not depend on the batch size. Returns points (batch, 3),
-    normals (batch, 3) (zeros if ``normals=False``), the number accepted, the
-    lane codes (0 out of cell, 1 rejected, 2 accepted) and a flag that the
-    density left [0, 1].
+    only, so results do not depend on the batch size. ``cols`` are the 16
+    columns of the region table. Returns the points as 3 arrays (batch,), the
+    normals as 3 arrays (empty if ``normals=False``), the lane codes (0 out of
+    cell, 1 rejected, 2 accepted) and the density values (empty without a
+    density). Accepted lanes are picked out, and the density checked, on the host.
     """
     lane = jnp.arange(batch, dtype=jnp.uint32)
     lo = start_lo + lane
     hi = start_hi + (lo < start_lo).astype(jnp.uint32)
     w0, w1, w2, w3, w4, _, _, _ = proposal_bits(seeds, lo, hi)
     slot = (w0 >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
-    keep = _unit(w1) < prob[slot]
-    region = jnp.where(keep, slot, alias[slot])
-    row = rows[region]
+    region = jnp.where(_unit(w1) < prob[slot], slot, alias[slot])
+    # materialise the indices and the gathered rows: XLA would otherwise fuse the
+    # hash into each of the 16 gathers and recompute it per column
+    region, w2, w3, w4 = jax.lax.optimization_barrier((region, w2, w3, w4))
+    row = jax.lax.optimization_barrier([c[region] for c in cols])
     point, normal, inside, w = evaluate(row, _unit(w2), _unit(w3), weights)
-    phi, bad = _density_values(density, point)
-    acc = inside & (_unit(w4) * row[:, 14] < w * phi)
+    phi = _density_values(density, point)
+    acc = inside & (_unit(w4) * row[14] < (w if phi is None else w * phi))
     codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
-    count = jnp.sum(acc, dtype=jnp.int32)
-    dest = jnp.where(acc, jnp.cumsum(acc, dtype=jnp.int32) - 1, batch)
-    pts = jnp.zeros((batch, 3), jnp.float32).at[dest].set(point, mode="drop")
-    if normals:
-        nrm = jnp.zeros((batch, 3), jnp.float32).at[dest].set(normal, mode="drop")
-    else:
-        nrm = jnp.zeros((0, 3), jnp.float32)
-    return pts, nrm, count, codes, bad & jnp.any(inside)
+    return point, (normal if normals else ()), codes, (() if phi is None else phi)
 
 
 @functools.partial(jax.jit, static_argnames=("weights", "density", "normals"))
-def propose_given(rows, region, seeds, start_lo, *, weights, density=None, normals=True):
+def propose_given(cols, region, seeds, start_lo, *, weights, density=None, normals=True):
     """Proposals in given regions (stratified mode): one per entry of ``region``."""
     batch = region.shape[0]
     lane = jnp.arange(batch, dtype=jnp.uint32)
     lo = start_lo + lane
     hi = jnp.zeros_like(lo) + (lo < start_lo).astype(jnp.uint32) + jnp.uint32(0x9E3779B9)
-    w0, w1, w2, w3, _, _, _, _ = proposal_bits(seeds, lo, hi)
-    row = rows[region]
-    point, normal, inside, w = evaluate(row, _unit(w0), _unit(w1), weights)
-    phi, bad = _density_values(density, point)
+    w0, w1, w2, _, _, _, _, _ = proposal_bits(seeds, lo, hi)
     valid = region >= 0
+    row = jax.lax.optimization_barrier([c[jnp.maximum(region, 0)] for c in cols])
+    point, normal, inside, w = evaluate(row, _unit(w0), _unit(w1), weights)
+    phi = _density_values(density, point)
     inside = inside & valid
-    acc = inside & (_unit(w2) * row[:, 14] < w * phi)
+    acc = inside & (_unit(w2) * row[14] < (w if phi is None else w * phi))
     codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
-    return point, normal, codes, bad & jnp.any(inside)
+    return point, (normal if normals else ()), codes, (() if phi is None else phi)
 
 
 def to_numpy(x) -> np.ndarray:

@@ -149,11 +149,13 @@ def _integrate(seeds, corners, origin, size, level, valid, *, per_region, chunk,
         lo = jnp.broadcast_to(jnp.arange(per_region, dtype=jnp.uint32), (nr, per_region))
         hi = jnp.broadcast_to(rid[:, None] ^ jnp.uint32(0x85EBCA6B), (nr, per_region))
         b = K.proposal_bits(seeds, lo, hi)
-        point, normal, inside, w = K.evaluate(rows[:, None, :], K._unit(b[0]), K._unit(b[1]),
-                                              weights)
+        cols = [rows[:, i, None] for i in range(K.ROW)]
+        point, normal, inside, w = K.evaluate(cols, K._unit(b[0]), K._unit(b[1]), weights)
         h = w
         if f is not None:
-            fv = jax.vmap(f)(point.reshape(-1, 3), normal.reshape(-1, 3))
+            p = jnp.stack([x.ravel() for x in point], axis=1)
+            nn = jnp.stack([x.ravel() for x in normal], axis=1)
+            fv = jax.vmap(f)(p, nn)
             fv = jnp.asarray(fv, jnp.float32).reshape(inside.shape)
             h = jnp.where(inside, w * fv, 0.0)
         mean = jnp.mean(h, axis=1)

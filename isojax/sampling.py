@@ -68,7 +68,7 @@ class SampleInfo(NamedTuple):
 class RegionTable:
     """Proposal regions of one isosurface for one choice of weights and regions."""
 
-    rows: jax.Array  # (R, 16) float32
+    cols: tuple  # 16 arrays (R,) float32: the columns of the region rows
     weight: np.ndarray  # (R,) area x bound, world units^2
     area: np.ndarray  # (R,) world units^2
     prob: jax.Array  # (2**log2_slots,) float32
@@ -177,7 +177,7 @@ def region_table(
     log2 = max(1, math.ceil(math.log2(weight.size)))
     prob, alias = alias_table(weight, log2)
     table = RegionTable(
-        rows=jnp.asarray(rows),
+        cols=tuple(jnp.asarray(np.ascontiguousarray(rows[:, i])) for i in range(K.ROW)),
         weight=weight,
         area=area,
         prob=jnp.asarray(prob),
@@ -228,11 +228,17 @@ def _check_density(density):
     return density
 
 
-def _density_error():
-    return ValueError(
-        "density returned values outside [0, 1] (or NaN): scale it into [0, 1], "
-        "e.g. density=lambda p: f(p) / f_max"
-    )
+def _check_phi(phi, codes) -> None:
+    """Raise if the density left [0, 1] at a point on the surface."""
+    if isinstance(phi, tuple):
+        return
+    v = K.to_numpy(phi)[codes > 0]
+    if not np.all((v >= 0) & (v <= 1)):
+        bad = v[~((v >= 0) & (v <= 1))][0]
+        raise ValueError(
+            f"density returned {bad!r} on the surface, outside [0, 1]: scale it into "
+            "[0, 1], e.g. density=lambda p: f(p) / f_max"
+        )
 
 
 def _rng_from_key(key, salt: int) -> np.random.Generator:
@@ -344,8 +350,8 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     counts = np.zeros(3, np.int64)
     got, start = 0, 0
     while got < n:
-        pts, nrm, cnt, codes, bad = K.propose_batch(
-            table.rows,
+        pts, nrm, codes, phi = K.propose_batch(
+            table.cols,
             table.prob,
             table.alias,
             seeds,
@@ -357,19 +363,17 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
             density=density,
             normals=normals,
         )
-        if bool(bad):
-            raise _density_error()
-        cnt = int(cnt)
-        take = min(cnt, n - got)
-        if take:
-            out[got : got + take] = K.to_numpy(pts[:take])
-            if normals:
-                out_n[got : got + take] = K.to_numpy(nrm[:take])
         codes = K.to_numpy(codes)
-        if got + take == n:
+        _check_phi(phi, codes)
+        idx = np.flatnonzero(codes == 2)
+        take = min(idx.size, n - got)
+        if take < idx.size or got + take == n:
             # count only up to the proposal that gave the n-th point
-            last = int(np.flatnonzero(codes == 2)[take - 1]) + 1
-            codes = codes[:last]
+            codes = codes[: int(idx[take - 1]) + 1]
+            idx = idx[:take]
+        _scatter_columns(out, got, pts, idx)
+        if normals:
+            _scatter_columns(out_n, got, nrm, idx)
         counts += np.bincount(codes, minlength=3)
         got += take
         start += batch
@@ -391,6 +395,11 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     return out, out_n, info
 
 
+def _scatter_columns(out, at, cols, idx):
+    for d in range(3):
+        out[at : at + idx.size, d] = K.to_numpy(cols[d])[idx]
+
+
 def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
     rng = _rng_from_key(key, 0x5747)
     q = n * table.weight / table.weight.sum()
@@ -405,8 +414,8 @@ def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
         part = region[s : s + chunk]
         if part.size < chunk:
             part = np.concatenate([part, np.full(chunk - part.size, -1, np.int32)])
-        point, normal, codes, bad = K.propose_given(
-            table.rows,
+        point, normal, codes, phi = K.propose_given(
+            table.cols,
             jnp.asarray(part),
             seeds,
             jnp.uint32(s & 0xFFFFFFFF),
@@ -414,13 +423,13 @@ def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
             density=density,
             normals=normals,
         )
-        if bool(bad):
-            raise _density_error()
-        codes = K.to_numpy(codes)[: min(chunk, total - s)]
-        acc = codes == 2
-        pts_l.append(K.to_numpy(point)[: codes.size][acc])
+        codes = K.to_numpy(codes)
+        _check_phi(phi, codes)
+        codes = codes[: min(chunk, total - s)]
+        idx = np.flatnonzero(codes == 2)
+        pts_l.append(np.stack([K.to_numpy(c)[idx] for c in point], axis=1))
         if normals:
-            nrm_l.append(K.to_numpy(normal)[: codes.size][acc])
+            nrm_l.append(np.stack([K.to_numpy(c)[idx] for c in normal], axis=1))
         counts += np.bincount(codes, minlength=3)
         if progress is not None:
             progress(int(counts[2]))
