@@ -24,8 +24,8 @@ region.
 
 Partition of unity (Algorithm 1). ``weights="continuous"`` uses
 ``phi_i = |n_i| / sum_j |n_j|`` so that ``phi_i / |n_i| = 1 / |n|_1 <= 1``;
-``weights="step"`` is the paper's ``gamma`` with threshold ``1/sqrt(3)`` and
-bound ``sqrt(3)``.
+``weights="step"`` is the paper's ``gamma`` with threshold ``1/sqrt(3)`` (less
+1e-5, see ``_STEP_THRESHOLD``) and bound ``sqrt(3)``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,13 @@ import jax.numpy as jnp
 import numpy as np
 
 ROW = 16
-_INV_SQRT3 = 1.0 / math.sqrt(3.0)
+# The paper's step gamma switches a chart on at |n_i| >= 1/sqrt(3). Exactly there
+# (planes with normal (1, 1, 1)/sqrt(3), e.g. x + y + z = c) float rounding would
+# decide the switch differently in each chart's evaluation, breaking the partition
+# of unity on a whole surface. The proof only needs a threshold <= 1/sqrt(3)
+# (paper, Algorithm 1), so ours sits 1e-5 below it: 100x the float32 error of a
+# normal, and a bound 1/_STEP_THRESHOLD that is sqrt(3) to 2e-5.
+_STEP_THRESHOLD = 1.0 / math.sqrt(3.0) - 1e-5
 # (u, v, t) axes for each chart axis a, and the transpose of the 2x2x2 corner
 # block that puts them in that order
 _UVT = ((1, 2, 0), (0, 2, 1), (0, 1, 2))
@@ -191,8 +197,8 @@ def _region_bound(al, be, h, u0, u1, v0, v1, weights):
         return 1.0 / jnp.maximum(ratio, 1.0), jnp.bool_(True)
     n_lo = jnp.where(norm_hi > 0, lo_t / safe_hi, 0.0)
     n_hi = jnp.where(norm_lo > 0, hi_t / jnp.where(norm_lo > 0, norm_lo, 1.0), 1.0)
-    bound = 1.0 / jnp.maximum(n_lo, _INV_SQRT3)
-    return bound, n_hi >= _INV_SQRT3 * (1.0 - 1e-5)
+    bound = 1.0 / jnp.maximum(n_lo, _STEP_THRESHOLD)
+    return bound, n_hi >= _STEP_THRESHOLD * (1.0 - 1e-5)
 
 
 def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
@@ -201,7 +207,7 @@ def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
         u0 = v0 = jnp.zeros((1,), jnp.float32)
         u1 = v1 = jnp.ones((1,), jnp.float32)
         ok = jnp.ones((1,), bool)
-        bound = jnp.full((1,), 1.0 if weights == "continuous" else math.sqrt(3.0), jnp.float32)
+        bound = jnp.full((1,), 1.0 if weights == "continuous" else 1.0 / _STEP_THRESHOLD, jnp.float32)
     else:
         bu0, bu1, bv0, bv1, has = _edge_bbox(f)
         k = 1 if regions == "bbox" else tiles
@@ -319,7 +325,7 @@ def evaluate(cols, xi, eta, weights):
         n1 = anu + anv + ant
         w = jnp.where(good, 1.0 / jnp.where(good, n1, 1.0), 0.0)
     else:
-        thr = jnp.float32(_INV_SQRT3)
+        thr = jnp.float32(_STEP_THRESHOLD)
         act = [(x >= thr).astype(jnp.float32) for x in (anu, anv, ant)]
         cnt = act[0] + act[1] + act[2]
         on = good & (act[2] > 0)

@@ -1,0 +1,380 @@
+"""Command-line interface: ``isojax sample``, ``isojax area``, ``isojax examples``.
+
+::
+
+    isojax sample VOLUME [--level C] -n N [--seed S] [--density EXPR]
+                  [--mode iid|stratified] [--weights continuous|step]
+                  [--regions tiles|bbox|face] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz)
+                  [--quiet]
+    isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
+    isojax examples
+
+``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
+example (then ``--level`` defaults to the example's isovalue). User errors are
+reported as ``isojax: error: <message>`` on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+PROG = "isojax"
+OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
+PROGRESS_MIN_POINTS = 1_000_000
+DEFAULT_AREA_N = 1_000_000
+
+
+class CLIError(Exception):
+    """A user error detected by the CLI itself (reported like library ValueErrors)."""
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors use the CLI's message format."""
+
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{PROG}: error: {message}\n")
+
+
+def _count(text: str) -> int:
+    """An integer count; also accepts 1e6 and 1_000_000."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not (math.isfinite(x) and x == int(x)):
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+    return int(x)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Unbiased sampling and Monte Carlo integration on isosurfaces of "
+        "trilinearly interpolated 3-D volumes.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    def add_volume_args(p):
+        p.add_argument(
+            "volume",
+            metavar="VOLUME",
+            help="a volume file (.npy .npz .nrrd .nhdr .nii .nii.gz .tif .tiff, or a directory "
+            "of TIFF slices) or the name of a built-in example (see 'isojax examples')",
+        )
+        p.add_argument(
+            "--level",
+            type=float,
+            default=None,
+            metavar="C",
+            help="isovalue (required for files; defaults to the example's level)",
+        )
+        p.add_argument(
+            "--spacing",
+            type=float,
+            nargs=3,
+            default=None,
+            metavar=("SX", "SY", "SZ"),
+            help="voxel size along x, y, z (replaces the file's spacing)",
+        )
+        p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+
+    ps = sub.add_parser("sample", help="draw random points (with normals) on the isosurface")
+    add_volume_args(ps)
+    ps.add_argument("-n", type=_count, required=True, metavar="N", help="number of points")
+    ps.add_argument(
+        "--density",
+        default=None,
+        metavar="EXPR",
+        help="sampling density in [0, 1] as a Python expression in the world coordinates "
+        "x, y, z, with jnp (jax.numpy) and pi, e.g. '0.5 + 0.5 * jnp.tanh(z)'",
+    )
+    ps.add_argument("--mode", choices=("iid", "stratified"), default="iid")
+    ps.add_argument("--weights", choices=("continuous", "step"), default="continuous")
+    ps.add_argument("--regions", choices=("tiles", "bbox", "face"), default="tiles")
+    ps.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT",
+        help="output file: .npz (points, normals, level), .ply (binary point cloud with "
+        "normals) or .xyz (text 'x y z nx ny nz')",
+    )
+    ps.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    ps.set_defaults(func=_cmd_sample)
+
+    pa = sub.add_parser("area", help="estimate the isosurface's area")
+    add_volume_args(pa)
+    pa.add_argument(
+        "-n",
+        type=_count,
+        default=DEFAULT_AREA_N,
+        metavar="N",
+        help=f"number of proposals (default {DEFAULT_AREA_N:_})",
+    )
+    pa.set_defaults(func=_cmd_area)
+
+    pe = sub.add_parser("examples", help="list the built-in example volumes")
+    pe.set_defaults(func=_cmd_examples)
+    return parser
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check_n(n: int, what: str = "-n") -> None:
+    if n <= 0:
+        raise CLIError(f"{what} must be a positive integer, got {n}")
+
+
+def _check_seed(seed: int) -> None:
+    if not 0 <= seed < 2**63:
+        raise CLIError(f"--seed must be an integer in [0, 2**63), got {seed}")
+
+
+def _is_example(name: str) -> bool:
+    from . import examples
+
+    return name in examples.EXAMPLES and not os.path.exists(name)
+
+
+def _load_surface(args):
+    """Load ``args.volume`` and build the isosurface at the requested or default level."""
+    import isojax
+
+    if args.level is None:
+        if not _is_example(args.volume):
+            raise CLIError(
+                f"--level is required for volume files (only built-in examples have a default "
+                f"level): {args.volume}"
+            )
+        level = isojax.examples.default_level(args.volume)
+    else:
+        level = args.level
+    if not math.isfinite(level):
+        raise CLIError(f"--level must be a finite number, got {level}")
+    vol = isojax.load(args.volume, spacing=args.spacing)
+    surf = isojax.isosurface(vol, level)
+    if surf.is_empty:
+        lo, hi = vol.value_range()
+        raise isojax.EmptySurfaceError(
+            f"the isosurface F = {level:g} has no boundary cells: the level is outside the "
+            f"volume's value range [{float(lo):g}, {float(hi):g}] (or the volume is constant)"
+        )
+    return vol, surf, level
+
+
+def _compile_density(expr: str):
+    """``lambda p: EXPR`` with ``x, y, z = p[0], p[1], p[2]`` and namespace {jnp, pi}."""
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        ast.parse(expr, mode="eval")
+    except SyntaxError as e:
+        caret = " " * max(0, (e.offset or 1) - 1) + "^"
+        raise CLIError(f"--density: invalid expression ({e.msg}):\n  {expr}\n  {caret}") from None
+    namespace = {"__builtins__": {}, "jnp": jnp, "pi": math.pi}
+    code = compile(f"lambda x, y, z: ({expr}\n)", "<--density>", "eval")
+    fxyz = eval(code, namespace)  # restricted namespace; the user's own expression
+
+    def density(p):
+        return fxyz(p[0], p[1], p[2])
+
+    # evaluate it once abstractly so that name errors etc. are reported clearly
+    try:
+        out = jax.eval_shape(density, jax.ShapeDtypeStruct((3,), jnp.float32))
+    except Exception as e:  # any failure of the user's expression
+        raise CLIError(f"--density {expr!r} cannot be evaluated: {type(e).__name__}: {e}") from None
+    shape = getattr(out, "shape", None)
+    if shape is None or tuple(shape) != ():
+        raise CLIError(
+            f"--density {expr!r} must give one number per point, got shape {shape} "
+            "(use x, y, z, not p)"
+        )
+    return density
+
+
+def _output_format(path: str) -> str:
+    suffix = Path(path).suffix.lower()
+    if suffix not in OUTPUT_FORMATS:
+        raise CLIError(
+            f"unknown output format {suffix or '(no suffix)'!r} of {path!r}: use one of "
+            f"{', '.join(OUTPUT_FORMATS)}"
+        )
+    parent = Path(path).expanduser().parent
+    if not parent.is_dir():
+        raise CLIError(f"output directory does not exist: {str(parent)!r}")
+    return suffix
+
+
+def write_ply(path, points: np.ndarray, normals: np.ndarray) -> None:
+    """Binary little-endian PLY point cloud with float x y z nx ny nz."""
+    n = int(points.shape[0])
+    rec = np.empty(n, dtype=[(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")])
+    for i, c in enumerate("xyz"):
+        rec[c] = points[:, i]
+        rec["n" + c] = normals[:, i]
+    header = (
+        "ply\n"
+        "format binary_little_endian 1.0\n"
+        "comment written by isojax\n"
+        f"element vertex {n}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property float nx\nproperty float ny\nproperty float nz\n"
+        "end_header\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        rec.tofile(f)
+
+
+def _write(path: str, fmt: str, points, normals, level: float) -> None:
+    points = np.asarray(points, np.float32)
+    normals = np.asarray(normals, np.float32)
+    if fmt == ".npz":
+        with open(path, "wb") as f:  # a file object: numpy appends nothing to the name
+            np.savez(f, points=points, normals=normals, level=np.float64(level))
+    elif fmt == ".ply":
+        write_ply(path, points, normals)
+    else:
+        np.savetxt(path, np.concatenate([points, normals], axis=1), fmt="%.7g")
+
+
+class _Progress:
+    """A tqdm bar fed with the cumulative point count."""
+
+    def __init__(self, total: int):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, unit="pt", unit_scale=True, file=sys.stderr)
+        self.done = 0
+
+    def __call__(self, got: int) -> None:
+        got = int(got)
+        if got > self.done:
+            self.bar.update(got - self.done)
+            self.done = got
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def _cmd_sample(args) -> int:
+    import jax
+
+    import isojax
+
+    fmt = _output_format(args.output)  # before any work
+    _check_n(args.n)
+    _check_seed(args.seed)
+    density = _compile_density(args.density) if args.density is not None else None
+    _, surf, level = _load_surface(args)
+    key = jax.random.key(args.seed)
+
+    progress = None
+    if args.n >= PROGRESS_MIN_POINTS and not args.quiet:
+        progress = _Progress(args.n)
+    t0 = time.perf_counter()
+    try:
+        points, normals, info = isojax.sample_with_normals(
+            key,
+            surf,
+            args.n,
+            density=density,
+            mode=args.mode,
+            weights=args.weights,
+            regions=args.regions,
+            progress=progress,
+        )
+    finally:
+        if progress is not None:
+            progress.close()
+    seconds = time.perf_counter() - t0
+
+    _write(args.output, fmt, points, normals, level)
+    count = int(points.shape[0])
+    rate = count / seconds if seconds > 0 else float("inf")
+    print(
+        f"{count} points -> {args.output}: {info.proposals} proposals, "
+        f"acceptance {100 * info.acceptance:.1f}%, out of cell "
+        f"{100 * info.out_of_cell_fraction:.1f}%, rejected {100 * info.rejected_fraction:.1f}%, "
+        f"{seconds:.3g} s, {rate:,.0f} points/s"
+    )
+    return 0
+
+
+def _cmd_area(args) -> int:
+    import jax
+
+    import isojax
+
+    _check_n(args.n)
+    _check_seed(args.seed)
+    _, surf, _ = _load_surface(args)
+    est = isojax.integrate(jax.random.key(args.seed), surf, args.n)
+    value, se = float(est.value), float(est.stderr)
+    if not math.isfinite(value):
+        raise CLIError("the area estimate is not finite (the isosurface table overflowed)")
+    s2 = float(surf.scale) ** 2
+    cells = int(surf.count())
+    print(f"area = {value:.6g} ± {se:.2g} (world units^2)")
+    print(f"boundary cells: {cells}")
+    print(f"area = {value / s2:.6g} ± {se / s2:.2g} (normalised unit^2, scale = {surf.scale:g})")
+    return 0
+
+
+def _cmd_examples(args) -> int:
+    from . import examples
+
+    width = max(len(name) for name in examples.EXAMPLES)
+    for name in examples.EXAMPLES:
+        print(f"{name:<{width}}  level {examples.default_level(name):g}")
+    return 0
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def main(argv=None) -> int:
+    """Run the CLI with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, or a usage error already reported by argparse
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    try:
+        return args.func(args)
+    except (CLIError, ValueError, TypeError, OSError) as e:
+        # ValueError covers isojax.EmptySurfaceError; OSError covers FileNotFoundError
+        # and unwritable outputs
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,203 @@
+"""Tests of the command-line interface (``isojax.cli.main``, in process)."""
+
+from __future__ import annotations
+
+import inspect
+import math
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import isojax
+from isojax import cli
+
+RADIUS = inspect.signature(isojax.examples.sphere).parameters["radius"].default
+N = 2000
+
+
+def run(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def read_ply(path):
+    with open(path, "rb") as f:
+        lines = []
+        while True:
+            line = f.readline().decode("ascii").strip()
+            lines.append(line)
+            if line == "end_header":
+                break
+        n = int(next(ln.split()[2] for ln in lines if ln.startswith("element vertex")))
+        props = [ln.split()[2] for ln in lines if ln.startswith("property float")]
+        rec = np.fromfile(f, dtype=[(p, "<f4") for p in props])
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert props == ["x", "y", "z", "nx", "ny", "nz"]
+    assert rec.shape == (n,)
+    pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+    nrm = np.stack([rec["nx"], rec["ny"], rec["nz"]], axis=1)
+    return pts, nrm
+
+
+def check_sphere(pts, nrm, n=N):
+    assert pts.shape == (n, 3) and nrm.shape == (n, 3)
+    assert pts.dtype == np.float32 and nrm.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(pts, axis=1), RADIUS, atol=0.02)
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-4)
+    # outward normals of a signed distance (negative inside)
+    assert np.all(np.sum(pts * nrm, axis=1) > 0)
+
+
+def test_sample_npz(tmp_path, capsys):
+    out = tmp_path / "out.npz"
+    code, stdout, err = run(capsys, "sample", "sphere", "-n", N, "-o", out)
+    assert code == 0, err
+    with np.load(out) as f:
+        check_sphere(f["points"], f["normals"])
+        assert float(f["level"]) == 0.0
+    assert stdout.count("\n") == 1
+    assert f"{N} points" in stdout and "proposals" in stdout and "points/s" in stdout
+    assert re.search(r"acceptance \d+(\.\d)?%", stdout)
+
+
+def test_sample_ply_and_xyz(tmp_path, capsys):
+    ply, xyz = tmp_path / "out.ply", tmp_path / "out.xyz"
+    assert run(capsys, "sample", "sphere", "-n", N, "--seed", 3, "-o", ply)[0] == 0
+    assert run(capsys, "sample", "sphere", "-n", N, "--seed", 3, "-o", xyz)[0] == 0
+    p1, n1 = read_ply(ply)
+    check_sphere(p1, n1)
+    data = np.loadtxt(xyz)
+    assert data.shape == (N, 6)
+    p2, n2 = data[:, :3].astype(np.float32), data[:, 3:].astype(np.float32)
+    check_sphere(p2, n2)
+    # same seed, same points (xyz keeps 7 significant digits)
+    np.testing.assert_allclose(p2, p1, atol=1e-6)
+
+
+def test_sample_options_and_density(tmp_path, capsys):
+    out = tmp_path / "d.npz"
+    argv = ["sample", "sphere", "-n", N, "--density", "0.5+0.5*z/0.4", "-o", out]
+    code, _, err = run(capsys, *argv)
+    assert code == 0, err
+    with np.load(out) as f:
+        pts = f["points"]
+    assert pts.shape == (N, 3)
+    # density 0.5 (1 + z/r) on the sphere: E[z] = r/3 ≈ 0.133
+    assert pts[:, 2].mean() > 0.05
+
+
+def test_sample_stratified(tmp_path, capsys):
+    out = tmp_path / "s.npz"
+    code, stdout, err = run(capsys, "sample", "sphere", "-n", N, "--mode", "stratified", "-o", out)
+    assert code == 0, err
+    with np.load(out) as f:
+        m = f["points"].shape[0]
+        check_sphere(f["points"], f["normals"], n=m)
+    assert 0 < m <= N and stdout.startswith(f"{m} points")
+
+
+def test_area_sphere(tmp_path, capsys):
+    code, out, err = run(capsys, "area", "sphere", "-n", 200_000)
+    assert code == 0, err
+    m = re.search(r"area = (\S+) ± (\S+) \(world units\^2\)", out)
+    assert m, out
+    exact = 4 * math.pi * RADIUS**2
+    assert abs(float(m.group(1)) - exact) < 0.02 * exact
+    assert 0 < float(m.group(2)) < 0.01 * exact
+    assert re.search(r"boundary cells: \d+", out)
+    assert "normalised" in out
+
+    # the same volume from a file without spacing: --level is required, --spacing applies
+    vol = isojax.examples.sphere()
+    path = tmp_path / "vol.npy"
+    np.save(path, vol.values)
+    code, _, err = run(capsys, "area", path, "-n", 200_000)
+    assert code == 2 and "--level" in err and "Traceback" not in err
+    h = float(vol.spacing[0])
+    code, out2, err = run(capsys, "area", path, "--level", 0, "--spacing", h, h, h, "-n", 200_000)
+    assert code == 0, err
+    assert out2.splitlines()[:2] == out.splitlines()[:2]
+
+
+def test_examples(capsys):
+    code, out, _ = run(capsys, "examples")
+    assert code == 0
+    names = [ln.split()[0] for ln in out.splitlines()]
+    assert "sphere" in names and "torus" in names
+    assert "level 1.5" in out  # the plane example's default
+
+
+def test_missing_file(tmp_path, capsys):
+    code, _, err = run(
+        capsys, "sample", tmp_path / "nope.nrrd", "--level", 1, "-n", 10, "-o", tmp_path / "o.npz"
+    )
+    assert code == 2
+    assert err.startswith("isojax: error:") and "no such file" in err
+    assert "Traceback" not in err
+    code, _, err = run(capsys, "area", "no_such_example")
+    assert code == 2 and "isojax: error:" in err
+
+
+def test_empty_surface(tmp_path, capsys):
+    out = tmp_path / "o.npz"
+    for argv in (
+        ["sample", "sphere", "--level", 100, "-n", 10, "-o", out],
+        ["area", "sphere", "--level", 100],
+    ):
+        code, _, err = run(capsys, *argv)
+        assert code == 2
+        assert err.startswith("isojax: error:") and "no boundary cells" in err
+    assert not out.exists()
+
+
+def test_bad_arguments(tmp_path, capsys):
+    code, _, err = run(capsys, "sample", "sphere", "-n", 10, "-o", tmp_path / "out.txt")
+    assert code == 2 and "output format" in err and ".txt" in err
+    code, _, err = run(capsys, "sample", "sphere", "-n", 0, "-o", tmp_path / "out.npz")
+    assert code == 2 and "positive" in err
+    code, _, err = run(capsys, "area", "sphere", "-n", -5)
+    assert code == 2 and "positive" in err
+    code, _, err = run(capsys, "area", "sphere", "-n", "2.5")
+    assert code == 2 and "integer" in err
+    code, _, err = run(capsys, "sample", "sphere", "-n", 10)  # no -o: argparse's error
+    assert code == 2 and "isojax" in err and "-o" in err
+    code, _, err = run(
+        capsys, "sample", "sphere", "-n", 10, "--mode", "lhs", "-o", tmp_path / "o.npz"
+    )
+    assert code == 2
+    assert not (tmp_path / "out.npz").exists() and not (tmp_path / "o.npz").exists()
+
+
+@pytest.mark.parametrize(
+    ("expr", "message"),
+    [
+        ("0.5 +* z", "invalid expression"),
+        ("sin(z)", "cannot be evaluated"),
+        ("__import__('os')", "cannot be evaluated"),
+        ("jnp.stack([x, y])", "one number per point"),
+    ],
+)
+def test_bad_density(tmp_path, capsys, expr, message):
+    code, _, err = run(
+        capsys, "sample", "sphere", "-n", 100, "--density", expr, "-o", tmp_path / "o.npz"
+    )
+    assert code == 2
+    assert err.startswith("isojax: error:") and message in err
+    assert "Traceback" not in err
+
+
+def test_help(capsys):
+    code, out, _ = run(capsys, "--help")
+    assert code == 0 and "sample" in out and "area" in out
+
+
+def test_python_dash_m():
+    proc = subprocess.run(
+        [sys.executable, "-m", "isojax", "examples"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "sphere" in proc.stdout and "torus" in proc.stdout
