@@ -54,29 +54,32 @@ WEIGHTS = ("continuous", "step")
 
 
 # --------------------------------------------------------------------------
-# random bits: a counter-based hash (pcg4d, Jarzynski & Olano 2020, JCGT 9(3))
+# random bits: counter-based hashing, one independent stream per uniform
 # --------------------------------------------------------------------------
-def _pcg4d(x, y, z, w):
-    m = jnp.uint32(1664525)
-    a = jnp.uint32(1013904223)
-    x = x * m + a
-    y = y * m + a
-    z = z * m + a
-    w = w * m + a
-    x = x + y * w
-    y = y + z * x
-    z = z + x * y
-    w = w + y * z
-    s = jnp.uint32(16)
-    x = x ^ (x >> s)
-    y = y ^ (y >> s)
-    z = z ^ (z >> s)
-    w = w ^ (w >> s)
-    x = x + y * w
-    y = y + z * x
-    z = z + x * y
-    w = w + y * z
-    return x, y, z, w
+# XLA's CPU loop fusion computes each output element on its own, so a hash that
+# yields several words at once would be recomputed for each word used. Each
+# uniform is therefore its own stream: Wellons' "triple32" (a 32-bit integer
+# hash with near-ideal avalanche) of the proposal counter offset by two seed words.
+N_SEEDS = 32  # two words per stream; streams 0-4 i.i.d., 5-7 stratified, 8-9 integrate
+
+
+def _triple32(x):
+    x = x ^ (x >> jnp.uint32(17))
+    x = x * jnp.uint32(0xED5AD4BB)
+    x = x ^ (x >> jnp.uint32(11))
+    x = x * jnp.uint32(0xAC4C1B51)
+    x = x ^ (x >> jnp.uint32(15))
+    x = x * jnp.uint32(0x31848BAB)
+    return x ^ (x >> jnp.uint32(14))
+
+
+def stream(seeds, k, lo, hi):
+    """32 random bits of stream ``k`` for proposal number ``hi * 2**32 + lo``."""
+    if not 0 <= 2 * k + 1 < N_SEEDS:  # a clamped index would silently repeat a stream
+        raise IndexError(f"stream {k} needs more than {N_SEEDS} seed words")
+    x = lo * jnp.uint32(0x9E3779B9) + seeds[2 * k]
+    x = x ^ _triple32(hi + seeds[2 * k + 1])
+    return _triple32(_triple32(x))
 
 
 def _unit(bits):
@@ -84,18 +87,9 @@ def _unit(bits):
     return (bits >> jnp.uint32(8)).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
-def proposal_bits(seeds, lo, hi):
-    """Eight independent 32-bit words for proposal number ``hi * 2**32 + lo``."""
-    a = _pcg4d(lo, hi, jnp.broadcast_to(seeds[0], lo.shape), jnp.broadcast_to(seeds[1], lo.shape))
-    b = _pcg4d(
-        lo ^ seeds[4], hi, jnp.broadcast_to(seeds[2], lo.shape), jnp.broadcast_to(seeds[3], lo.shape)
-    )
-    return a + b
-
-
 def seeds_from_key(key) -> jax.Array:
-    """Five uint32 seed words drawn from a JAX key (one threefry call)."""
-    return jax.random.bits(key, (5,), jnp.uint32)
+    """Seed words drawn from a JAX key (one threefry call)."""
+    return jax.random.bits(key, (N_SEEDS,), jnp.uint32)
 
 
 # --------------------------------------------------------------------------
@@ -207,7 +201,9 @@ def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
         u0 = v0 = jnp.zeros((1,), jnp.float32)
         u1 = v1 = jnp.ones((1,), jnp.float32)
         ok = jnp.ones((1,), bool)
-        bound = jnp.full((1,), 1.0 if weights == "continuous" else 1.0 / _STEP_THRESHOLD, jnp.float32)
+        bound = jnp.full(
+            (1,), 1.0 if weights == "continuous" else 1.0 / _STEP_THRESHOLD, jnp.float32
+        )
     else:
         bu0, bu1, bv0, bv1, has = _edge_bbox(f)
         k = 1 if regions == "bbox" else tiles
@@ -343,65 +339,54 @@ def _density_values(density, point):
     return jnp.asarray(jax.vmap(density)(p), jnp.float32).reshape(point[0].shape)
 
 
-@functools.partial(
-    jax.jit, static_argnames=("batch", "log2_slots", "weights", "density", "normals")
-)
-def propose_batch(
-    cols,
-    prob,
-    alias,
-    seeds,
-    start_lo,
-    start_hi,
-    *,
-    batch,
-    log2_slots,
-    weights,
-    density=None,
-    normals=True,
-):
-    """One batch of i.i.d. proposals.
+@functools.partial(jax.jit, static_argnames=("batch", "log2_slots"))
+def draw_batch(prob, alias, seeds, start_lo, start_hi, *, batch, log2_slots):
+    """Region and uniforms (xi, eta, u) of proposals ``start .. start + batch - 1``.
 
-    Proposal ``j`` (global index ``start + lane``) depends on ``j`` and the seeds
-    only, so results do not depend on the batch size. ``cols`` are the 16
-    columns of the region table. Returns the points as 3 arrays (batch,), the
-    normals as 3 arrays (empty if ``normals=False``), the lane codes (0 out of
-    cell, 1 rejected, 2 accepted) and the density values (empty without a
-    density). Accepted lanes are picked out, and the density checked, on the host.
+    Proposal ``j`` depends on ``j`` and the seeds only, so results do not depend
+    on the batch size. This is a jit of its own on purpose: inside one XLA CPU
+    computation the hash would be fused into, and recomputed by, each of the 16
+    column gathers that read its result.
     """
     lane = jnp.arange(batch, dtype=jnp.uint32)
     lo = start_lo + lane
     hi = start_hi + (lo < start_lo).astype(jnp.uint32)
-    w0, w1, w2, w3, w4, _, _, _ = proposal_bits(seeds, lo, hi)
-    slot = (w0 >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
-    region = jnp.where(_unit(w1) < prob[slot], slot, alias[slot])
-    # materialise the indices and the gathered rows: XLA would otherwise fuse the
-    # hash into each of the 16 gathers and recompute it per column
-    region, w2, w3, w4 = jax.lax.optimization_barrier((region, w2, w3, w4))
-    row = jax.lax.optimization_barrier([c[region] for c in cols])
-    point, normal, inside, w = evaluate(row, _unit(w2), _unit(w3), weights)
-    phi = _density_values(density, point)
-    acc = inside & (_unit(w4) * row[14] < (w if phi is None else w * phi))
-    codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
-    return point, (normal if normals else ()), codes, (() if phi is None else phi)
+    slot = (stream(seeds, 0, lo, hi) >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
+    region = jnp.where(_unit(stream(seeds, 1, lo, hi)) < prob[slot], slot, alias[slot])
+    return region, *(_unit(stream(seeds, k, lo, hi)) for k in (2, 3, 4))
+
+
+@jax.jit
+def gather_rows(cols, region):
+    """The 16 row entries of each proposal's region (region < 0: row 0)."""
+    r = jnp.maximum(region, 0)
+    return tuple(c[r] for c in cols)
 
 
 @functools.partial(jax.jit, static_argnames=("weights", "density", "normals"))
-def propose_given(cols, region, seeds, start_lo, *, weights, density=None, normals=True):
-    """Proposals in given regions (stratified mode): one per entry of ``region``."""
-    batch = region.shape[0]
-    lane = jnp.arange(batch, dtype=jnp.uint32)
-    lo = start_lo + lane
-    hi = jnp.zeros_like(lo) + (lo < start_lo).astype(jnp.uint32) + jnp.uint32(0x9E3779B9)
-    w0, w1, w2, _, _, _, _, _ = proposal_bits(seeds, lo, hi)
-    valid = region >= 0
-    row = jax.lax.optimization_barrier([c[jnp.maximum(region, 0)] for c in cols])
-    point, normal, inside, w = evaluate(row, _unit(w0), _unit(w1), weights)
+def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=True):
+    """Evaluate proposals drawn by :func:`draw_batch` (region < 0: no proposal).
+
+    ``row`` comes from :func:`gather_rows` (a separate jit, so that the gathers are
+    not fused into and repeated by every consumer). Returns the points as 3
+    arrays, the normals as 3 arrays (empty if ``normals=False``), the lane codes
+    (0 out of cell, 1 rejected, 2 accepted) and the density values (empty without
+    a density). Accepted lanes are picked out, and the density checked, on the host.
+    """
+    point, normal, inside, w = evaluate(row, xi, eta, weights)
     phi = _density_values(density, point)
-    inside = inside & valid
-    acc = inside & (_unit(w2) * row[14] < (w if phi is None else w * phi))
+    inside = inside & (region >= 0)
+    acc = inside & (u * row[14] < (w if phi is None else w * phi))
     codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
     return point, (normal if normals else ()), codes, (() if phi is None else phi)
+
+
+@functools.partial(jax.jit, static_argnames=("batch",))
+def draw_given(seeds, start_lo, *, batch):
+    """Uniforms (xi, eta, u) for stratified proposals ``start .. start + batch - 1``."""
+    lo = start_lo + jnp.arange(batch, dtype=jnp.uint32)
+    hi = (lo < start_lo).astype(jnp.uint32)
+    return tuple(_unit(stream(seeds, k, lo, hi)) for k in (5, 6, 7))
 
 
 def to_numpy(x) -> np.ndarray:

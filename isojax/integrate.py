@@ -119,8 +119,9 @@ def integrate(
 
 
 @functools.partial(jax.jit, static_argnames=("per_region", "chunk", "f", "weights", "regions"))
-def _integrate(seeds, corners, origin, size, level, valid, *, per_region, chunk, f, weights,
-               regions):
+def _integrate(
+    seeds, corners, origin, size, level, valid, *, per_region, chunk, f, weights, regions
+):
     m = corners.shape[0]
     nchunks = -(-m // chunk)
     pad = nchunks * chunk - m
@@ -140,17 +141,17 @@ def _integrate(seeds, corners, origin, size, level, valid, *, per_region, chunk,
 
     def body(x):
         c, o, s, v, ci = x
-        rows, _, area = K.cell_regions(c, o, s, level, v, regions=regions, tiles=1,
-                                       weights=weights)
+        rows, _, area = K.cell_regions(c, o, s, level, v, regions=regions, tiles=1, weights=weights)
         rows = rows.reshape(-1, K.ROW)
         area = area.reshape(-1)
         nr = rows.shape[0]
         rid = ci * jnp.uint32(nr) + jnp.arange(nr, dtype=jnp.uint32)
         lo = jnp.broadcast_to(jnp.arange(per_region, dtype=jnp.uint32), (nr, per_region))
         hi = jnp.broadcast_to(rid[:, None] ^ jnp.uint32(0x85EBCA6B), (nr, per_region))
-        b = K.proposal_bits(seeds, lo, hi)
+        xi = K._unit(K.stream(seeds, 8, lo, hi))
+        eta = K._unit(K.stream(seeds, 9, lo, hi))
         cols = [rows[:, i, None] for i in range(K.ROW)]
-        point, normal, inside, w = K.evaluate(cols, K._unit(b[0]), K._unit(b[1]), weights)
+        point, normal, inside, w = K.evaluate(cols, xi, eta, weights)
         h = w
         if f is not None:
             p = jnp.stack([x.ravel() for x in point], axis=1)

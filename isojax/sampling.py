@@ -80,6 +80,7 @@ class RegionTable:
 
     @property
     def size(self) -> int:
+        """Number of regions (the columns are padded beyond it with never-drawn rows)."""
         return int(self.weight.shape[0])
 
     @property
@@ -176,6 +177,8 @@ def region_table(
         raise EmptySurfaceError("no proposal region of the isosurface has positive area")
     log2 = max(1, math.ceil(math.log2(weight.size)))
     prob, alias = alias_table(weight, log2)
+    # pad to the slot count: tables of similar size share one compiled kernel
+    rows = np.concatenate([rows, np.zeros(((1 << log2) - rows.shape[0], K.ROW), np.float32)])
     table = RegionTable(
         cols=tuple(jnp.asarray(np.ascontiguousarray(rows[:, i])) for i in range(K.ROW)),
         weight=weight,
@@ -193,7 +196,9 @@ def region_table(
 
 def _check_key(key) -> jax.Array:
     if not isinstance(key, jax.Array):
-        raise TypeError(f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}")
+        raise TypeError(
+            f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}"
+        )
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         if key.shape != ():
             raise ValueError(f"expected a single key, got a key array of shape {key.shape}")
@@ -350,8 +355,7 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     counts = np.zeros(3, np.int64)
     got, start = 0, 0
     while got < n:
-        pts, nrm, codes, phi = K.propose_batch(
-            table.cols,
+        region, xi, eta, u = K.draw_batch(
             table.prob,
             table.alias,
             seeds,
@@ -359,9 +363,10 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
             jnp.uint32(start >> 32),
             batch=batch,
             log2_slots=table.log2_slots,
-            weights=weights,
-            density=density,
-            normals=normals,
+        )
+        row = K.gather_rows(table.cols, region)
+        pts, nrm, codes, phi = K.evaluate_batch(
+            row, region, xi, eta, u, weights=weights, density=density, normals=normals
         )
         codes = K.to_numpy(codes)
         _check_phi(phi, codes)
@@ -414,11 +419,14 @@ def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
         part = region[s : s + chunk]
         if part.size < chunk:
             part = np.concatenate([part, np.full(chunk - part.size, -1, np.int32)])
-        point, normal, codes, phi = K.propose_given(
-            table.cols,
-            jnp.asarray(part),
-            seeds,
-            jnp.uint32(s & 0xFFFFFFFF),
+        xi, eta, u = K.draw_given(seeds, jnp.uint32(s & 0xFFFFFFFF), batch=chunk)
+        part = jnp.asarray(part)
+        point, normal, codes, phi = K.evaluate_batch(
+            K.gather_rows(table.cols, part),
+            part,
+            xi,
+            eta,
+            u,
             weights=table.weights,
             density=density,
             normals=normals,

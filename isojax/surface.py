@@ -99,8 +99,11 @@ def _corner_views(block: np.ndarray):
     for dz in (0, 1):
         for dy in (0, 1):
             for dx in (0, 1):
-                yield block[dx : block.shape[0] - 1 + dx, dy : block.shape[1] - 1 + dy,
-                            dz : block.shape[2] - 1 + dz]
+                yield block[
+                    dx : block.shape[0] - 1 + dx,
+                    dy : block.shape[1] - 1 + dy,
+                    dz : block.shape[2] - 1 + dz,
+                ]
 
 
 def _scan(values: np.ndarray, c: np.float32):
@@ -251,7 +254,7 @@ def _isosurface_traced(vol: Volume, level, capacity: int, cell_shape) -> Isosurf
     i, j, k = jnp.unravel_index(idx, cell_shape)
     ijk = jnp.stack([i, j, k], axis=1).astype(jnp.float32)
     sp = jnp.asarray(vol.spacing, jnp.float32)
-    org = jnp.asarray(vol.origin, jnp.float32) + ijk * sp
+    org = jnp.asarray(vol.origin, jnp.float32)[None, :] + ijk * sp[None, :]
     size = jnp.broadcast_to(sp, (capacity, 3))
     return Isosurface(
         origin=org,
@@ -263,4 +266,3 @@ def _isosurface_traced(vol: Volume, level, capacity: int, cell_shape) -> Isosurf
         scale=vol.scale,
         level_shift=0.0,
     )
-

@@ -41,10 +41,13 @@ def _check_values(values):
     if isinstance(values, jax.core.Tracer):
         # traced under jit/vmap: shape and dtype can be checked, values cannot
         if values.ndim != 3 or min(values.shape) < 2:
-            raise ValueError(f"volume values must be a 3-D array with >= 2 samples per axis, "
-                             f"got shape {values.shape}")
-        if not (jnp.issubdtype(values.dtype, jnp.integer)
-                or jnp.issubdtype(values.dtype, jnp.floating)):
+            raise ValueError(
+                f"volume values must be a 3-D array with >= 2 samples per axis, "
+                f"got shape {values.shape}"
+            )
+        if not (
+            jnp.issubdtype(values.dtype, jnp.integer) or jnp.issubdtype(values.dtype, jnp.floating)
+        ):
             raise TypeError(f"volume values must be real numbers, got dtype {values.dtype}")
         return values
     arr = np.asarray(values)

@@ -52,16 +52,23 @@ def chi_square_p(counts, ref_area, min_frac=0.005):
     return stats.chisquare(obs[keep], exp[keep]).pvalue
 
 
-def project_one_face(rng, corners, level, n):
-    """A biased sampler (negative control): uniform (x, y), z from the z-chart only."""
+def project_one_face(rng, corners, level, n, axis=2):
+    """A biased sampler (negative control): uniform on one face, solved along ``axis``."""
     c = np.asarray(corners, float) - level
-    out = []
-    while sum(len(o) for o in out) < n:
-        x, y = rng.random(4 * n), rng.random(4 * n)
-        a = trilinear(c, x, y, 0.0)
-        b = trilinear(c, x, y, 1.0) - a
+    out, got = [], 0
+    for _ in range(1000):
+        u, v = rng.random(4 * n), rng.random(4 * n)
+        pts = [u, v]
+        pts.insert(axis, np.zeros_like(u))
+        a = trilinear(c, *pts)
+        pts[axis] = np.ones_like(u)
+        b = trilinear(c, *pts) - a
         with np.errstate(divide="ignore", invalid="ignore"):
-            z = -a / b
-        ok = (z >= 0) & (z < 1)
-        out.append(np.stack([x[ok], y[ok], z[ok]], axis=1))
-    return np.concatenate(out)[:n]
+            t = -a / b
+        ok = (t >= 0) & (t < 1)
+        pts[axis] = t
+        out.append(np.stack(pts, axis=1)[ok])
+        got += int(ok.sum())
+        if got >= n:
+            return np.concatenate(out)[:n]
+    raise RuntimeError("the surface has (almost) no graph along this axis")

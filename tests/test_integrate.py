@@ -111,11 +111,11 @@ def test_empty_surface_integrates_to_zero(key):
 
 
 def test_integrate_no_retrace_same_shape(key):
-    from isojax import integrate as I
+    from isojax.integrate import _integrate
 
     s1 = isojax.isosurface(isojax.examples.sphere(20, radius=0.3), 0.0, capacity=3000)
     s2 = isojax.isosurface(isojax.examples.sphere(20, radius=0.35), 0.0, capacity=3000)
     isojax.integrate(key, s1, 10_000)
-    before = I._integrate._cache_size()
+    before = _integrate._cache_size()
     isojax.integrate(key, s2, 10_000)
-    assert I._integrate._cache_size() == before
+    assert _integrate._cache_size() == before

@@ -13,7 +13,9 @@ import isojax
 from isojax import _kernels as K
 
 OPTIONS = list(itertools.product(("continuous", "step"), ("face", "bbox", "tiles")))
-P_MIN = 1e-3  # fixed keys: a correct sampler passes deterministically
+# Fixed keys make every test deterministic. With ~80 tests at 1e-4 a correct
+# sampler fails one with probability < 1 %; every negative control sits below 1e-6.
+P_MIN = 1e-4
 
 
 def _unit_surface(corners, level=0.0):
@@ -74,7 +76,7 @@ def test_hyperbolic_cylinder_uniform(key, weights, regions):
 
 def test_hyperbolic_negative_control():
     rng = np.random.default_rng(2)
-    pts = O.project_one_face(rng, [0, 0, 0, 1, 0, 0, 0, 1], 0.25, 20_000)
+    pts = O.project_one_face(rng, [0, 0, 0, 1, 0, 0, 0, 1], 0.25, 20_000, axis=0)
     xs, cdf, _ = _arc_cdf()
     assert stats.kstest(np.interp(pts[:, 0], xs, cdf), "uniform").pvalue < 1e-6
 
@@ -214,13 +216,13 @@ def test_prefix_of_larger_run(key):
 
 def test_no_retrace_for_new_data_of_same_shape(key):
     s1 = isojax.isosurface(isojax.examples.sphere(24, radius=0.3), 0.0)
-    s2 = isojax.isosurface(isojax.examples.sphere(24, radius=0.35), 0.0)
+    s2 = isojax.isosurface(isojax.examples.sphere(24, radius=0.31), 0.0)
     t1, t2 = isojax.region_table(s1), isojax.region_table(s2)
-    assert t1.log2_slots == t2.log2_slots
+    assert t1.size != t2.size and t1.log2_slots == t2.log2_slots  # padded to one shape
     isojax.sample(key, s1, 2000)
-    before = K.propose_batch._cache_size()
+    before = K.evaluate_batch._cache_size()
     isojax.sample(key, s2, 2000)
-    assert K.propose_batch._cache_size() == before
+    assert K.evaluate_batch._cache_size() == before
 
 
 def test_alias_table_exact():
