@@ -74,12 +74,15 @@ def _triple32(x):
 
 
 def stream(seeds, k, lo, hi):
-    """32 random bits of stream ``k`` for proposal number ``hi * 2**32 + lo``."""
+    """32 random bits of stream ``k`` for proposal number ``hi * 2**32 + lo``.
+
+    ``hi`` may be a scalar (one batch never straddles a multiple of 2**32), in
+    which case its mixing costs nothing per lane.
+    """
     if not 0 <= 2 * k + 1 < N_SEEDS:  # a clamped index would silently repeat a stream
         raise IndexError(f"stream {k} needs more than {N_SEEDS} seed words")
     x = lo * jnp.uint32(0x9E3779B9) + seeds[2 * k]
-    x = x ^ _triple32(hi + seeds[2 * k + 1])
-    return _triple32(_triple32(x))
+    return _triple32(_triple32(x) ^ _triple32(hi + seeds[2 * k + 1]))
 
 
 def _unit(bits):
@@ -339,21 +342,26 @@ def _density_values(density, point):
     return jnp.asarray(jax.vmap(density)(p), jnp.float32).reshape(point[0].shape)
 
 
-@functools.partial(jax.jit, static_argnames=("batch", "log2_slots"))
-def draw_batch(prob, alias, seeds, start_lo, start_hi, *, batch, log2_slots):
-    """Region and uniforms (xi, eta, u) of proposals ``start .. start + batch - 1``.
+@functools.partial(jax.jit, static_argnames=("batch",))
+def draw_uniforms(seeds, start_lo, start_hi, *, batch):
+    """The 5 uniforms (slot, coin, xi, eta, u) of proposals ``start .. start + batch - 1``.
 
-    Proposal ``j`` depends on ``j`` and the seeds only, so results do not depend
-    on the batch size. This is a jit of its own on purpose: inside one XLA CPU
-    computation the hash would be fused into, and recomputed by, each of the 16
-    column gathers that read its result.
+    ``start`` is a multiple of ``batch`` (a power of two), so the high word is
+    the same for the whole batch. Proposal ``j`` depends on ``j`` and the seeds
+    only: results do not depend on the batch size. Each output is one fusion
+    computing its own stream; everything that reads them is a separate jit, so
+    that XLA cannot fuse the hash into (and repeat it in) every consumer.
     """
-    lane = jnp.arange(batch, dtype=jnp.uint32)
-    lo = start_lo + lane
-    hi = start_hi + (lo < start_lo).astype(jnp.uint32)
-    slot = (stream(seeds, 0, lo, hi) >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
-    region = jnp.where(_unit(stream(seeds, 1, lo, hi)) < prob[slot], slot, alias[slot])
-    return region, *(_unit(stream(seeds, k, lo, hi)) for k in (2, 3, 4))
+    lo = start_lo + jnp.arange(batch, dtype=jnp.uint32)
+    slot = stream(seeds, 0, lo, start_hi)
+    return (slot, *(_unit(stream(seeds, k, lo, start_hi)) for k in (1, 2, 3, 4)))
+
+
+@functools.partial(jax.jit, static_argnames=("log2_slots",))
+def pick_regions(prob, alias, slot_bits, coin, *, log2_slots):
+    """Walker alias choice: slot from the top bits, then the slot's own item or its alias."""
+    slot = (slot_bits >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
+    return jnp.where(coin < prob[slot], slot, alias[slot])
 
 
 @jax.jit
@@ -365,7 +373,7 @@ def gather_rows(cols, region):
 
 @functools.partial(jax.jit, static_argnames=("weights", "density", "normals"))
 def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=True):
-    """Evaluate proposals drawn by :func:`draw_batch` (region < 0: no proposal).
+    """Evaluate proposals (region < 0: no proposal).
 
     ``row`` comes from :func:`gather_rows` (a separate jit, so that the gathers are
     not fused into and repeated by every consumer). Returns the points as 3
@@ -385,8 +393,7 @@ def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=Tr
 def draw_given(seeds, start_lo, *, batch):
     """Uniforms (xi, eta, u) for stratified proposals ``start .. start + batch - 1``."""
     lo = start_lo + jnp.arange(batch, dtype=jnp.uint32)
-    hi = (lo < start_lo).astype(jnp.uint32)
-    return tuple(_unit(stream(seeds, k, lo, hi)) for k in (5, 6, 7))
+    return tuple(_unit(stream(seeds, k, lo, jnp.uint32(0))) for k in (5, 6, 7))
 
 
 def to_numpy(x) -> np.ndarray:

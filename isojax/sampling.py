@@ -29,7 +29,7 @@ from .surface import EmptySurfaceError, Isosurface
 
 __all__ = ["sample", "sample_with_normals", "SampleInfo", "region_table", "RegionTable"]
 
-DEFAULT_REGIONS = "tiles"
+DEFAULT_REGIONS = "bbox"
 DEFAULT_TILES = 3
 _CHUNK_CELLS = 1 << 14
 _MAX_BATCH = 1 << 24
@@ -354,20 +354,24 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     out_n = np.empty((n, 3), np.float32) if normals else None
     counts = np.zeros(3, np.int64)
     got, start = 0, 0
-    while got < n:
-        region, xi, eta, u = K.draw_batch(
-            table.prob,
-            table.alias,
-            seeds,
-            jnp.uint32(start & 0xFFFFFFFF),
-            jnp.uint32(start >> 32),
-            batch=batch,
-            log2_slots=table.log2_slots,
+
+    def launch(start):
+        slot, coin, xi, eta, u = K.draw_uniforms(
+            seeds, jnp.uint32(start & 0xFFFFFFFF), jnp.uint32(start >> 32), batch=batch
         )
+        region = K.pick_regions(table.prob, table.alias, slot, coin, log2_slots=table.log2_slots)
         row = K.gather_rows(table.cols, region)
-        pts, nrm, codes, phi = K.evaluate_batch(
+        return K.evaluate_batch(
             row, region, xi, eta, u, weights=weights, density=density, normals=normals
         )
+
+    rate = 0.25  # running acceptance estimate, for deciding whether to dispatch ahead
+    pending = launch(start)
+    while got < n:
+        # dispatch the next batch before the host work on this one (JAX runs it
+        # asynchronously), unless this batch alone will very likely finish the job
+        ahead = launch(start + batch) if (n - got) > 0.8 * rate * batch else None
+        pts, nrm, codes, phi = pending
         codes = K.to_numpy(codes)
         _check_phi(phi, codes)
         idx = np.flatnonzero(codes == 2)
@@ -382,6 +386,7 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
         counts += np.bincount(codes, minlength=3)
         got += take
         start += batch
+        rate = max(counts[2] / max(counts.sum(), 1), 1e-3)
         if progress is not None:
             progress(got)
         if got == 0 and start >= 64 * batch:
@@ -389,6 +394,7 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
                 f"no point was accepted in {start} proposals: the density is (almost) "
                 "zero on the whole surface"
             )
+        pending = ahead if ahead is not None else (launch(start) if got < n else None)
     info = SampleInfo(
         proposals=int(counts.sum()),
         out_of_cell=int(counts[0]),
