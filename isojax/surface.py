@@ -95,35 +95,35 @@ def _check_level(level) -> float:
     return c
 
 
-def _corner_views(block: np.ndarray):
-    for dz in (0, 1):
-        for dy in (0, 1):
-            for dx in (0, 1):
-                yield block[
-                    dx : block.shape[0] - 1 + dx,
-                    dy : block.shape[1] - 1 + dy,
-                    dz : block.shape[2] - 1 + dz,
-                ]
-
-
-def _scan(values: np.ndarray, c: np.float32):
-    """Flat indices of boundary cells and whether any corner of one equals c."""
-    nx, ny, nz = values.shape
+def _slabs(nx: int, ny: int, nz: int):
     per_slab = max(1, _SLAB_CELLS // ((ny - 1) * (nz - 1)))
-    found, ties = [], False
     for i0 in range(0, nx - 1, per_slab):
-        i1 = min(nx - 1, i0 + per_slab)
+        yield i0, min(nx - 1, i0 + per_slab)
+
+
+def _has_value(values: np.ndarray, c: np.float32) -> bool:
+    """Whether any grid value equals c (slab by slab, to bound temporaries)."""
+    return any(bool(np.any(values[i0 : i1 + 1] == c)) for i0, i1 in _slabs(*values.shape))
+
+
+def _scan(values: np.ndarray, c: np.float32) -> np.ndarray:
+    """Flat indices of the cells whose corner range contains c (not all equal to it)."""
+    nx, ny, nz = values.shape
+    found = []
+    for i0, i1 in _slabs(nx, ny, nz):
         block = np.asarray(values[i0 : i1 + 1], dtype=np.float32)
-        vmin = vmax = None
-        for view in _corner_views(block):
-            vmin = view.copy() if vmin is None else np.minimum(vmin, view, out=vmin)
-            vmax = view.copy() if vmax is None else np.maximum(vmax, view, out=vmax)
-        mask = (vmin <= c) & (vmax >= c) & ~((vmin == c) & (vmax == c))
+        # min and max over the 8 corners, one axis at a time
+        lo = np.minimum(block[:-1], block[1:])
+        hi = np.maximum(block[:-1], block[1:])
+        lo = np.minimum(lo[:, :-1], lo[:, 1:])
+        hi = np.maximum(hi[:, :-1], hi[:, 1:])
+        lo = np.minimum(lo[:, :, :-1], lo[:, :, 1:])
+        hi = np.maximum(hi[:, :, :-1], hi[:, :, 1:])
+        mask = (lo <= c) & (hi >= c) & ~((lo == c) & (hi == c))
         idx = np.flatnonzero(mask)
         if idx.size:
-            ties = ties or bool(np.any(block == c))
             found.append(idx + i0 * (ny - 1) * (nz - 1))
-    return (np.concatenate(found) if found else np.zeros(0, np.int64)), ties
+    return np.concatenate(found) if found else np.zeros(0, np.int64)
 
 
 def _gather(values, idx, cell_shape, spacing, origin):
@@ -200,18 +200,17 @@ def isosurface(vol: Volume, level, *, capacity: int | None = None) -> Isosurface
     c = _check_level(level)
     values = vol.values
     c32 = np.float32(c)
-    idx, ties = _scan(values, c32)
     shift = 0.0
-    if ties:
+    if _has_value(values, c32):
         lo, hi = vol.value_range()
         delta = max(abs(c), 1e-3 * (hi - lo), 1e-30) * 2.0**-20
         for _ in range(60):
             c32 = np.float32(c + delta)
-            if c32 != np.float32(c) and not np.any(values == c32):
+            if c32 != np.float32(c) and not _has_value(values, c32):
                 break
             delta *= 2.0
         shift = float(c32) - c
-        idx, _ = _scan(values, c32)
+    idx = _scan(values, c32)
     org, size, corners = _gather(values, idx, cell_shape, vol.spacing, vol.origin)
     m = idx.size
     valid = np.ones(m, bool)

@@ -67,15 +67,16 @@ def test_vmap_over_levels_matches_loop(key):
     cap = 12_000
 
     def area(c):
-        return isojax.integrate(key, isojax.isosurface(vol, c, capacity=cap), 100_000)
+        return isojax.integrate(key, isojax.isosurface(vol, c, capacity=cap), 400_000)
 
     batched = jax.jit(jax.vmap(area))(levels)
     assert not np.any(np.asarray(batched.value) != np.asarray(batched.value))  # no NaN
     for i, c in enumerate(np.asarray(levels)):
-        one = isojax.integrate(key, isojax.isosurface(vol, float(c), capacity=cap), 100_000)
+        one = isojax.integrate(key, isojax.isosurface(vol, float(c), capacity=cap), 400_000)
         np.testing.assert_allclose(float(batched.value[i]), float(one.value), rtol=2e-5)
         exact = 4 * np.pi * (0.3 + float(c)) ** 2  # level c of |p| - r: radius r + c
-        assert abs(float(one.value) - exact) < 0.01 * exact
+        # Monte Carlo error plus the O(h^2) shape error of the interpolant (< 0.5 % here)
+        assert abs(float(one.value) - exact) < 3 * float(one.stderr) + 0.005 * exact
 
 
 def test_vmap_over_volumes(key):
