@@ -138,7 +138,7 @@ def bench_isojax(surf, n, repeat, name, kwargs):
     regions = kwargs.get("regions", isojax.sampling.DEFAULT_REGIONS)
     tiles = kwargs.get("tiles", isojax.sampling.DEFAULT_TILES) if regions == "tiles" else 1
     key = (kwargs.get("weights", "continuous"), regions, tiles)
-    # region_table caches per surface and options: "tiles3" reuses "default"'s table
+    # region_table caches per surface and options: "bbox" reuses "default"'s table
     cached = key in isojax.sampling._TABLES.get(surf, {})
     t_table, _ = timed(lambda: isojax.region_table(surf, **kwargs))
     t_first, _ = timed(lambda: isojax.sample(jax.random.key(10_000), surf, n, **kwargs))
