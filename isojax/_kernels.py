@@ -258,17 +258,13 @@ def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
     return rows, weight, jnp.where(ok, area, 0.0)
 
 
-def regions_per_cell(regions: str, tiles: int) -> int:
-    return 3 * (1 if regions in ("face", "bbox") else tiles * tiles)
-
-
 @functools.partial(jax.jit, static_argnames=("regions", "tiles", "weights"))
 def cell_regions(corners, origin, size, level, valid, *, regions, tiles, weights):
     """Region rows for a batch of cells.
 
     corners (M, 8), origin (M, 3), size (M, 3), level (), valid (M,) ->
     rows (M, K, 16), weight (M, K) = area * bound (0 where empty), area (M, K),
-    with K = regions_per_cell(regions, tiles).
+    with K = 3 (face, bbox) or 3 * tiles**2 (tiles).
     """
     c = (corners - level).astype(jnp.float32)
 

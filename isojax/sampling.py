@@ -395,7 +395,12 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
                 "zero on the whole surface"
             )
         pending = ahead if ahead is not None else (launch(start) if got < n else None)
-    info = SampleInfo(
+    info = _info(counts, table)
+    return out, out_n, info
+
+
+def _info(counts, table) -> SampleInfo:
+    return SampleInfo(
         proposals=int(counts.sum()),
         out_of_cell=int(counts[0]),
         rejected=int(counts[1]),
@@ -403,7 +408,6 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
         regions=table.size,
         proposal_mass=table.mass,
     )
-    return out, out_n, info
 
 
 def _scatter_columns(out, at, cols, idx):
@@ -449,12 +453,5 @@ def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
             progress(int(counts[2]))
     pts = np.concatenate(pts_l) if pts_l else np.zeros((0, 3), np.float32)
     nrm = (np.concatenate(nrm_l) if nrm_l else np.zeros((0, 3), np.float32)) if normals else None
-    info = SampleInfo(
-        proposals=int(counts.sum()),
-        out_of_cell=int(counts[0]),
-        rejected=int(counts[1]),
-        accepted=int(counts[2]),
-        regions=table.size,
-        proposal_mass=table.mass,
-    )
+    info = _info(counts, table)
     return pts, nrm, info
