@@ -382,7 +382,10 @@ def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=Tr
     inside = inside & (region >= 0)
     acc = inside & (u * row[14] < (w if phi is None else w * phi))
     codes = inside.astype(jnp.uint8) + acc.astype(jnp.uint8)
-    return point, (normal if normals else ()), codes, (() if phi is None else phi)
+    # (batch, 3) rows: the host then takes accepted rows with one contiguous gather
+    point = jnp.stack(point, axis=1)
+    normal = jnp.stack(normal, axis=1) if normals else ()
+    return point, normal, codes, (() if phi is None else phi)
 
 
 @functools.partial(jax.jit, static_argnames=("batch",))

@@ -380,9 +380,9 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
             # count only up to the proposal that gave the n-th point
             codes = codes[: int(idx[take - 1]) + 1]
             idx = idx[:take]
-        _scatter_columns(out, got, pts, idx)
+        _take_rows(out, got, pts, idx)
         if normals:
-            _scatter_columns(out_n, got, nrm, idx)
+            _take_rows(out_n, got, nrm, idx)
         counts += np.bincount(codes, minlength=3)
         got += take
         start += batch
@@ -410,9 +410,8 @@ def _info(counts, table) -> SampleInfo:
     )
 
 
-def _scatter_columns(out, at, cols, idx):
-    for d in range(3):
-        out[at : at + idx.size, d] = K.to_numpy(cols[d])[idx]
+def _take_rows(out, at, rows, idx):
+    np.take(K.to_numpy(rows), idx, axis=0, out=out[at : at + idx.size])
 
 
 def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
@@ -445,9 +444,9 @@ def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
         _check_phi(phi, codes)
         codes = codes[: min(chunk, total - s)]
         idx = np.flatnonzero(codes == 2)
-        pts_l.append(np.stack([K.to_numpy(c)[idx] for c in point], axis=1))
+        pts_l.append(K.to_numpy(point)[idx])
         if normals:
-            nrm_l.append(np.stack([K.to_numpy(c)[idx] for c in normal], axis=1))
+            nrm_l.append(K.to_numpy(normal)[idx])
         counts += np.bincount(codes, minlength=3)
         if progress is not None:
             progress(int(counts[2]))
