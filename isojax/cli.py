@@ -4,7 +4,7 @@
 
     isojax sample VOLUME [--level C] -n N [--seed S] [--density EXPR]
                   [--mode iid|stratified] [--weights continuous|step]
-                  [--regions tiles|bbox|face] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz)
+                  [--regions bbox|tiles|face] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz)
                   [--quiet]
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
     isojax examples
@@ -109,7 +109,12 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     ps.add_argument("--mode", choices=("iid", "stratified"), default="iid")
     ps.add_argument("--weights", choices=("continuous", "step"), default="continuous")
-    ps.add_argument("--regions", choices=("tiles", "bbox", "face"), default="tiles")
+    ps.add_argument(
+        "--regions",
+        choices=("tiles", "bbox", "face"),
+        default=None,
+        help="proposal regions (default: the library's, the fastest)",
+    )
     ps.add_argument(
         "-o",
         "--output",
@@ -298,6 +303,7 @@ def _cmd_sample(args) -> int:
         progress = _Progress(args.n)
     t0 = time.perf_counter()
     try:
+        options = {} if args.regions is None else {"regions": args.regions}
         points, normals, info = isojax.sample_with_normals(
             key,
             surf,
@@ -305,8 +311,8 @@ def _cmd_sample(args) -> int:
             density=density,
             mode=args.mode,
             weights=args.weights,
-            regions=args.regions,
             progress=progress,
+            **options,
         )
     finally:
         if progress is not None:
@@ -357,6 +363,25 @@ def _cmd_examples(args) -> int:
 # --------------------------------------------------------------------------- entry point
 
 
+def _enable_compilation_cache() -> None:
+    """Keep compiled kernels between runs (most of a short run is JIT compilation).
+
+    ``ISOJAX_CACHE_DIR`` sets the folder (default ``~/.cache/isojax/jax``); an
+    empty value turns the cache off.
+    """
+    path = os.environ.get("ISOJAX_CACHE_DIR", str(Path.home() / ".cache" / "isojax" / "jax"))
+    if not path:
+        return
+    import jax
+
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    except OSError:
+        pass  # an unwritable home only costs compile time
+
+
 def main(argv=None) -> int:
     """Run the CLI with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     parser = _build_parser()
@@ -364,6 +389,7 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help, or a usage error already reported by argparse
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    _enable_compilation_cache()
     try:
         return args.func(args)
     except (CLIError, ValueError, TypeError, OSError) as e:
