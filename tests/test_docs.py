@@ -10,7 +10,6 @@ MODULES = [
     "isojax.surface",
     "isojax.sampling",
     "isojax.integrate",
-    "isojax.io",
     "isojax.examples",
 ]
 
