@@ -31,6 +31,7 @@ Partition of unity (Algorithm 1). ``weights="continuous"`` uses
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
 import jax
@@ -186,13 +187,23 @@ def _region_bound(al, be, h, u0, u1, v0, v1, weights):
     lo_u, hi_u = _abs_range(fu / h[0])
     lo_v, hi_v = _abs_range(fv / h[1])
     lo_t, hi_t = _abs_range(ft / h[2])
-    norm_hi = jnp.sqrt(hi_u**2 + hi_v**2 + hi_t**2)
+    # |g_j| ranges over the box: [lo_j, hi_j]. On the positive orthant |a|_2/|a|_1
+    # is quasi-convex and a_t/|a|_2 quasi-concave (their sub-/super-level sets are
+    # convex), so over the box of |g| their max / min sit at its 8 vertices.
+    vert = [jnp.stack(c) for c in itertools.product((lo_u, hi_u), (lo_v, hi_v), (lo_t, hi_t))]
+    vert = jnp.stack(vert)  # (8, 3)
+    n1 = jnp.sum(vert, axis=1)
+    n2 = jnp.sqrt(jnp.sum(vert * vert, axis=1))
+    nonzero = n1 > 0
     norm_lo = jnp.sqrt(lo_u**2 + lo_v**2 + lo_t**2)
-    safe_hi = jnp.where(norm_hi > 0, norm_hi, 1.0)
+    safety = jnp.float32(1.0 + 1e-5)  # float32 rounding of ranges vs. evaluation
     if weights == "continuous":
-        ratio = jnp.where(norm_hi > 0, (lo_u + lo_v + lo_t) / safe_hi, 1.0)
-        return 1.0 / jnp.maximum(ratio, 1.0), jnp.bool_(True)
-    n_lo = jnp.where(norm_hi > 0, lo_t / safe_hi, 0.0)
+        ratio = jnp.where(nonzero, n2 / jnp.where(nonzero, n1, 1.0), 0.0)
+        best = jnp.max(ratio)
+        bound = jnp.where(best > 0, jnp.minimum(best * safety, 1.0), 1.0)
+        return bound, jnp.bool_(True)
+    nt = jnp.where(n2 > 0, vert[:, 2] / jnp.where(n2 > 0, n2, 1.0), 1.0)
+    n_lo = jnp.where(jnp.any(n2 > 0), jnp.min(nt), 0.0) / safety
     n_hi = jnp.where(norm_lo > 0, hi_t / jnp.where(norm_lo > 0, norm_lo, 1.0), 1.0)
     bound = 1.0 / jnp.maximum(n_lo, _STEP_THRESHOLD)
     return bound, n_hi >= _STEP_THRESHOLD * (1.0 - 1e-5)

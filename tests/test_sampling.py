@@ -234,3 +234,20 @@ def test_alias_table_exact():
         w[0] += 1.0
         prob, alias = alias_table(w)
         np.testing.assert_allclose(alias_probabilities(prob, alias, n), w / w.sum(), atol=1e-7)
+
+
+@pytest.mark.parametrize("weights,regions", OPTIONS)
+def test_region_bounds_hold(weights, regions):
+    """Every region's bound dominates phi_t/|n_t| inside it (else rejection saturates)."""
+    rng = np.random.default_rng(5)
+    vals = rng.normal(size=(6, 5, 4)).astype(np.float32)
+    surf = isojax.isosurface(isojax.Volume(vals, spacing=(1.0, 0.6, 1.7)), 0.0)
+    table = isojax.region_table(surf, weights=weights, regions=regions)
+    rows = np.stack([np.asarray(c)[: table.size] for c in table.cols], axis=1)
+    reps = 400
+    r = np.repeat(rows, reps, axis=0)
+    xi, eta = (rng.random(r.shape[0]).astype(np.float32) for _ in range(2))
+    _, _, inside, w = K.evaluate([r[:, i] for i in range(K.ROW)], xi, eta, weights)
+    inside, w = np.asarray(inside), np.asarray(w)
+    assert inside.mean() > 0.3
+    assert np.all(w[inside] <= r[inside, 14] * (1 + 1e-6))
