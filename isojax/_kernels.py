@@ -13,7 +13,8 @@ and the surface is the graph ``t = -alpha / beta`` over the chart's domain
 ``{(u, v) : 0 <= -alpha/beta < 1}``. One *region* is a rectangle of ``(u, v)``
 from which proposals are drawn uniformly; a row of the region table stores the
 bilinear coefficients of ``alpha`` and ``beta`` re-parameterised over that
-rectangle, so a proposal needs one gathered row and no permutation:
+rectangle, so a proposal needs one gathered row (stored as 16 columns) and
+no permutation:
 
     row = [a0 a1 a2 a3 | b0 b1 b2 b3 | ou su ov sv ot st | bound axis]
 

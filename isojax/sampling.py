@@ -308,12 +308,15 @@ def sample(
         gives the bound 1 instead of sqrt(3) and weights without jumps, so more
         proposals are accepted. ``"step"`` is the paper's gamma (threshold
         1/sqrt(3)), kept to reproduce its Table 1. Both are exactly unbiased.
-    regions : {"tiles", "bbox", "face"}
+    regions : {"bbox", "tiles", "face"}
         Where proposals are drawn: ``"face"`` is the paper's whole cell faces,
-        ``"bbox"`` the exact bounding box of each chart's domain (from the
-        edge crossings), ``"tiles"`` (default, the fastest) the ``tiles x tiles``
-        pieces of that box that can meet the surface. All are supersets of the
+        ``"bbox"`` (default, the fastest) the exact bounding box of each chart's
+        domain (from the edge crossings), ``"tiles"`` the ``tiles x tiles``
+        pieces of that box that can meet the surface (a few % more accepted,
+        but 3-5x more regions to gather from). All are supersets of the
         support, so all are exact.
+    tiles : int
+        Tiles per side for ``regions="tiles"``.
     batch_size : int
         Proposals per kernel call; results do not depend on it.
     progress : callable, optional
