@@ -334,6 +334,11 @@ def main(argv=None):
         "--repeat", type=int, default=3, help="timed runs per configuration (best reported)"
     )
     p.add_argument("--out", type=Path, default=None, help="write all results as JSON here")
+    p.add_argument(
+        "--keep-freed-memory",
+        action="store_true",
+        help="call isojax.keep_freed_memory() first (what the isojax CLI does)",
+    )
     args = p.parse_args(argv)
     n = args.n if args.n is not None else (1_000_000 if args.quick else 10_000_000)
     if n <= 0 or args.repeat <= 0:
@@ -348,6 +353,10 @@ def main(argv=None):
         f"python {info['python']}, jax {info['jax']}, backend {info['backend']} {info['devices']}"
     )
     print(f"n = {n:,}, repeat = {args.repeat}, quick = {args.quick}", flush=True)
+    if args.keep_freed_memory:
+        import isojax
+
+        print(f"isojax.keep_freed_memory(): {isojax.keep_freed_memory()}", flush=True)
 
     results = {}
     t0 = time.perf_counter()

@@ -1,6 +1,7 @@
 """isojax: unbiased sampling, integration and meshing of trilinear isosurfaces in JAX."""
 
 from . import examples
+from ._allocator import keep_freed_memory
 from .integrate import Estimate, integrate
 from .io import load, load_raw
 from .sampling import RegionTable, SampleInfo, region_table, sample, sample_with_normals
@@ -19,6 +20,7 @@ __all__ = [
     "examples",
     "integrate",
     "isosurface",
+    "keep_freed_memory",
     "load",
     "load_raw",
     "region_table",

@@ -390,6 +390,9 @@ def main(argv=None) -> int:
     except SystemExit as e:  # --help, or a usage error already reported by argparse
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     _enable_compilation_cache()
+    import isojax
+
+    isojax.keep_freed_memory()  # our own process: trade resident memory for speed
     try:
         return args.func(args)
     except (CLIError, ValueError, TypeError, OSError) as e:

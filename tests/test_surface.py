@@ -149,3 +149,13 @@ def test_bad_arguments(key):
         jax.jit(lambda c: isojax.isosurface(isojax.examples.sphere(8), c))(0.0)
     with pytest.raises(TypeError, match="jit"):
         jax.jit(lambda s: isojax.sample(key, s, 10)[0])(surf)
+
+
+def test_keep_freed_memory_is_opt_in_and_harmless(key):
+    import platform
+
+    applied = isojax.keep_freed_memory()
+    assert applied is (platform.system() == "Linux" and platform.libc_ver()[0] == "glibc")
+    surf = isojax.isosurface(isojax.examples.sphere(16), 0.0)
+    pts, _ = isojax.sample(key, surf, 100)
+    assert pts.shape == (100, 3)
