@@ -245,17 +245,9 @@ def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
         ok = ok & active
     du, dv = u1 - u0, v1 - v0
     # alpha and beta re-parameterised over the region (bilinear restricts to bilinear)
-    ra = _bilinear_coeffs(
-        _eval_bilinear(al, u0, v0),
-        _eval_bilinear(al, u1, v0),
-        _eval_bilinear(al, u0, v1),
-        _eval_bilinear(al, u1, v1),
-    )
-    rb = _bilinear_coeffs(
-        _eval_bilinear(be, u0, v0),
-        _eval_bilinear(be, u1, v0),
-        _eval_bilinear(be, u0, v1),
-        _eval_bilinear(be, u1, v1),
+    ra, rb = (
+        _bilinear_coeffs(*(_eval_bilinear(c, uu, vv) for vv in (v0, v1) for uu in (u0, u1)))
+        for c in (al, be)
     )
     n = u0.shape[0]
     rows = jnp.stack(

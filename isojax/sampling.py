@@ -70,7 +70,6 @@ class RegionTable:
 
     cols: tuple  # 16 arrays (R,) float32: the columns of the region rows
     weight: np.ndarray  # (R,) area x bound, world units^2
-    area: np.ndarray  # (R,) world units^2
     prob: jax.Array  # (2**log2_slots,) float32
     alias: jax.Array  # (2**log2_slots,) int32
     log2_slots: int
@@ -142,7 +141,7 @@ def region_table(
 
     m = surf.num_cells
     chunk = min(_CHUNK_CELLS, 1 << max(0, math.ceil(math.log2(m))))
-    rows_l, weight_l, area_l = [], [], []
+    rows_l, weight_l = [], []
     for i0 in range(0, m, chunk):
         sl = slice(i0, min(m, i0 + chunk))
         pad = chunk - (sl.stop - sl.start)
@@ -153,7 +152,7 @@ def region_table(
                 x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)])
             return x
 
-        rows, weight, area = K.cell_regions(
+        rows, weight, _ = K.cell_regions(
             take(surf.corners, 0.0),
             take(surf.origin, 0.0),
             take(surf.size, 1.0),
@@ -165,14 +164,11 @@ def region_table(
         )
         rows = K.to_numpy(rows).reshape(-1, K.ROW)
         weight = K.to_numpy(weight).ravel()
-        area = K.to_numpy(area).ravel()
         keep = weight > 0
         rows_l.append(rows[keep])
         weight_l.append(weight[keep].astype(np.float64))
-        area_l.append(area[keep].astype(np.float64))
     rows = np.concatenate(rows_l)
     weight = np.concatenate(weight_l)
-    area = np.concatenate(area_l)
     if weight.size == 0:
         raise EmptySurfaceError("no proposal region of the isosurface has positive area")
     log2 = max(1, math.ceil(math.log2(weight.size)))
@@ -182,7 +178,6 @@ def region_table(
     table = RegionTable(
         cols=tuple(jnp.asarray(np.ascontiguousarray(rows[:, i])) for i in range(K.ROW)),
         weight=weight,
-        area=area,
         prob=jnp.asarray(prob),
         alias=jnp.asarray(alias),
         log2_slots=log2,
@@ -351,8 +346,7 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     seeds = K.seeds_from_key(key)
     if mode == "stratified":
         return _stratified(key, table, seeds, n, density, batch_size, progress, normals)
-    batch = 1 << min(int(math.log2(_MAX_BATCH)), max(10, math.ceil(math.log2(batch_size))))
-    batch = min(batch, max(1 << 10, 1 << math.ceil(math.log2(2 * n + 1024))))
+    batch = min(_pow2_batch(batch_size), _pow2_batch(2 * n + 1024))
     out = np.empty((n, 3), np.float32)
     out_n = np.empty((n, 3), np.float32) if normals else None
     counts = np.zeros(3, np.int64)
@@ -402,6 +396,11 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     return out, out_n, info
 
 
+def _pow2_batch(size: int) -> int:
+    """The power of two >= size, clipped to [2**10, _MAX_BATCH] (few compiled shapes)."""
+    return 1 << min(int(math.log2(_MAX_BATCH)), max(10, math.ceil(math.log2(size))))
+
+
 def _info(counts, table) -> SampleInfo:
     return SampleInfo(
         proposals=int(counts.sum()),
@@ -424,7 +423,7 @@ def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
     counts_r += rng.random(q.shape[0]) < (q - counts_r)
     region = np.repeat(np.arange(table.size, dtype=np.int32), counts_r)
     total = region.size
-    chunk = 1 << min(int(math.log2(_MAX_BATCH)), max(10, math.ceil(math.log2(batch_size))))
+    chunk = _pow2_batch(batch_size)
     pts_l, nrm_l = [], []
     counts = np.zeros(3, np.int64)
     for s in range(0, total, chunk):
