@@ -236,7 +236,7 @@ def _check_phi(phi, codes) -> None:
     if not np.all((v >= 0) & (v <= 1)):
         bad = v[~((v >= 0) & (v <= 1))][0]
         raise ValueError(
-            f"density returned {bad!r} on the surface, outside [0, 1]: scale it into "
+            f"density returned {float(bad):g} on the surface, outside [0, 1]: scale it into "
             "[0, 1], e.g. density=lambda p: f(p) / f_max"
         )
 
