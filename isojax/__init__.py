@@ -4,6 +4,14 @@ from . import examples
 from ._allocator import keep_freed_memory
 from .integrate import Estimate, integrate
 from .io import load, load_raw
+from .poisson import (
+    Coverage,
+    PoissonDisk,
+    PoissonDiskInfo,
+    coverage,
+    curvature_radius,
+    poisson_disk,
+)
 from .sampling import RegionTable, SampleInfo, region_table, sample, sample_with_normals
 from .surface import EmptySurfaceError, Isosurface, isosurface
 from .volume import Volume
@@ -11,18 +19,24 @@ from .volume import Volume
 __version__ = "0.1.0"
 
 __all__ = [
+    "Coverage",
     "Estimate",
     "EmptySurfaceError",
     "Isosurface",
+    "PoissonDisk",
+    "PoissonDiskInfo",
     "RegionTable",
     "SampleInfo",
     "Volume",
+    "coverage",
+    "curvature_radius",
     "examples",
     "integrate",
     "isosurface",
     "keep_freed_memory",
     "load",
     "load_raw",
+    "poisson_disk",
     "region_table",
     "sample",
     "sample_with_normals",

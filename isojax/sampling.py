@@ -70,6 +70,7 @@ class RegionTable:
 
     cols: tuple  # 16 arrays (R,) float32: the columns of the region rows
     weight: np.ndarray  # (R,) area x bound, world units^2
+    cell: np.ndarray  # (R,) int64, the row of the cell (box) each region belongs to
     prob: jax.Array  # (2**log2_slots,) float32
     alias: jax.Array  # (2**log2_slots,) int32
     log2_slots: int
@@ -139,45 +140,76 @@ def region_table(
     if key in cache:
         return cache[key]
 
-    m = surf.num_cells
-    chunk = min(_CHUNK_CELLS, 1 << max(0, math.ceil(math.log2(m))))
-    rows_l, weight_l = [], []
-    for i0 in range(0, m, chunk):
-        sl = slice(i0, min(m, i0 + chunk))
-        pad = chunk - (sl.stop - sl.start)
+    table = build_table(
+        K.to_numpy(surf.corners),
+        K.to_numpy(surf.origin),
+        K.to_numpy(surf.size),
+        float(surf.level),
+        K.to_numpy(surf.valid),
+        weights=weights,
+        regions=regions,
+        tiles=tiles,
+    )
+    cache[key] = table
+    return table
 
-        def take(x, fill, pad=pad, sl=sl):
-            x = x[sl]
-            if pad:
-                x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)])
-            return x
+
+def build_table(
+    corners, origin, size, level, valid=None, *, weights, regions, tiles, coarse=False
+) -> RegionTable:
+    """Region table of any list of trilinear boxes (numpy arrays, as in an Isosurface).
+
+    Used for voxels and for Poisson-disk fragments alike. ``valid=None``: all rows.
+    ``coarse=True`` pads chunks and slots to a few sizes only (powers of 8), so that
+    tables of changing size (gap-filling fragments) reuse compiled kernels.
+    Raises :class:`EmptySurfaceError` if no region has positive mass.
+    """
+    m = corners.shape[0]
+    if valid is None:
+        valid = np.ones(m, bool)
+    per_cell = 3 * (tiles * tiles if regions == "tiles" else 1)
+    chunk = min(_CHUNK_CELLS, 1 << max(0, math.ceil(math.log2(max(m, 1)))))
+    if coarse:
+        chunk = _CHUNK_CELLS if m > _CHUNK_CELLS // 4 else _CHUNK_CELLS // 8
+    rows_l, weight_l, cell_l = [], [], []
+    for i0 in range(0, m, chunk):
+        i1 = min(m, i0 + chunk)
+
+        def take(x, fill, i0=i0, i1=i1):
+            out = np.full((chunk,) + x.shape[1:], fill, np.float32 if x.dtype != bool else bool)
+            out[: i1 - i0] = x[i0:i1]
+            return jnp.asarray(out)
 
         rows, weight, _ = K.cell_regions(
-            take(surf.corners, 0.0),
-            take(surf.origin, 0.0),
-            take(surf.size, 1.0),
-            surf.level,
-            take(surf.valid, False),
+            take(corners, 0.0),
+            take(origin, 0.0),
+            take(size, 1.0),
+            jnp.float32(level),
+            take(valid, False),
             regions=regions,
             tiles=tiles,
             weights=weights,
         )
         rows = K.to_numpy(rows).reshape(-1, K.ROW)
         weight = K.to_numpy(weight).ravel()
-        keep = weight > 0
+        keep = np.flatnonzero(weight > 0)
         rows_l.append(rows[keep])
         weight_l.append(weight[keep].astype(np.float64))
-    rows = np.concatenate(rows_l)
-    weight = np.concatenate(weight_l)
+        cell_l.append((keep // per_cell + i0).astype(np.int64))
+    rows = np.concatenate(rows_l) if rows_l else np.zeros((0, K.ROW), np.float32)
+    weight = np.concatenate(weight_l) if weight_l else np.zeros(0)
     if weight.size == 0:
         raise EmptySurfaceError("no proposal region of the isosurface has positive area")
     log2 = max(1, math.ceil(math.log2(weight.size)))
+    if coarse:
+        log2 = max(12, 3 * math.ceil(log2 / 3))
     prob, alias = alias_table(weight, log2)
     # pad to the slot count: tables of similar size share one compiled kernel
     rows = np.concatenate([rows, np.zeros(((1 << log2) - rows.shape[0], K.ROW), np.float32)])
-    table = RegionTable(
+    return RegionTable(
         cols=tuple(jnp.asarray(np.ascontiguousarray(rows[:, i])) for i in range(K.ROW)),
         weight=weight,
+        cell=np.concatenate(cell_l),
         prob=jnp.asarray(prob),
         alias=jnp.asarray(alias),
         log2_slots=log2,
@@ -185,8 +217,6 @@ def region_table(
         regions=regions,
         tiles=tiles,
     )
-    cache[key] = table
-    return table
 
 
 def _check_key(key) -> jax.Array:
