@@ -243,13 +243,24 @@ class _Packing:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         return np.concatenate(out_a), np.concatenate(out_b)
 
-    def add(self, cand: np.ndarray, crad: np.ndarray) -> int:
-        """Process darts ``cand`` (in order) as sequential dart throwing; return accepted."""
+    def add(self, cand: np.ndarray, crad: np.ndarray, chunk: int = 1 << 16) -> int:
+        """Process darts ``cand`` (in order) as sequential dart throwing; return accepted.
+
+        Darts are taken ``chunk`` at a time, so that the pairs among one chunk's
+        darts stay few (about ``chunk**2 pi r**2 / area``) even where the disks
+        are large compared with the surface.
+        """
+        got = 0
+        for i in range(0, cand.shape[0], chunk):
+            got += self._add(cand[i : i + chunk], crad[i : i + chunk])
+        return got
+
+    def _add(self, cand: np.ndarray, crad: np.ndarray) -> int:
         if not cand.shape[0]:
             return 0
         keep = np.ones(cand.shape[0], bool)
         if self.points.shape[0]:
-            if self.nclass == 1:
+            if self.lam == 1.0:
                 # uniform: the nearest existing sample decides
                 tree = self.trees()[0][1]
                 _, j = tree.query(cand, k=1, distance_upper_bound=self.r * (1 + _EPS))
@@ -270,23 +281,15 @@ class _Packing:
         return int(np.count_nonzero(ok))
 
     def near(self, org: np.ndarray, size: np.ndarray) -> np.ndarray:
-        """(F, k) indices of the samples nearest to each box centre, -1 padded.
-
-        ``_NEIGHBOURS`` per radius class, within reach of covering the box.
-        """
-        nb = []
-        hd = 0.5 * float(np.sqrt(np.sum(size * size, axis=1)).max()) if org.shape[0] else 0.0
-        centre = org + 0.5 * size
-        for c, (idx, tree) in enumerate(self.trees()):
-            if tree is None:
-                continue
-            k = min(_NEIGHBOURS, idx.size)
-            _, j = tree.query(centre, k=k, distance_upper_bound=self._upper(c) + hd)
-            j = j.reshape(org.shape[0], k)
-            nb.append(np.where(j < idx.size, idx[np.minimum(j, idx.size - 1)], -1))
-        if not nb:
+        """(F, k) indices of the samples nearest to each box centre, -1 padded (uniform)."""
+        idx, tree = self.trees()[0]
+        if tree is None:
             return np.full((org.shape[0], 1), -1, np.int64)
-        return np.concatenate(nb, axis=1)
+        hd = 0.5 * float(np.sqrt(np.sum(size * size, axis=1)).max()) if org.shape[0] else 0.0
+        k = min(_NEIGHBOURS, idx.size)
+        _, j = tree.query(org + 0.5 * size, k=k, distance_upper_bound=self.r + hd)
+        j = j.reshape(org.shape[0], k)
+        return np.where(j < idx.size, idx[np.minimum(j, idx.size - 1)], -1)
 
     def covered(self, org, size, rlo, nb) -> np.ndarray:
         """Boxes that one of the samples ``nb`` (F, k) covers.
@@ -294,7 +297,9 @@ class _Packing:
         Box ``[org, org + size]`` is covered by sample ``q`` if its farthest corner
         from ``q`` is within ``max(r_q, min r over the box)``: then every point of
         the box conflicts with ``q``. Only the listed samples are tried (a box that
-        another sample would cover is kept: conservative, never wrong).
+        another sample would cover is kept: conservative, never wrong). Uniform
+        radii: the samples nearest to a box's centre are the ones to try, and
+        children inherit their parent's list.
         """
         out = np.zeros(org.shape[0], bool)
         half = 0.5 * size * (1 + 1e-7)
@@ -309,6 +314,38 @@ class _Packing:
             d2 = np.einsum("ij,ij->i", far, far)
             lim = self.radii[q] if rlo is None else np.maximum(self.radii[q], rlo[ok])
             out[np.flatnonzero(ok)[d2 <= lim * lim * (1 - _EPS)]] = True
+        return out
+
+    def covered_all(self, org, size, rlo) -> np.ndarray:
+        """Like :meth:`covered`, trying every sample within reach (the adaptive rule).
+
+        With varying radii the covering sample need not be among the few nearest
+        (a larger disk farther away may cover the box), and a box that is never
+        recognised as covered would be split forever; so all pairs within reach
+        are tried, grouped by radius class to bound their number.
+        """
+        out = np.zeros(org.shape[0], bool)
+        if not org.shape[0] or not self.points.shape[0]:
+            return out
+        half = 0.5 * size * (1 + 1e-7)
+        centre = org + 0.5 * size
+        hd = float(np.sqrt(np.sum(half * half, axis=1)).max())
+        cf = self._cls(rlo)
+        for c1 in range(self.nclass):
+            i1 = np.flatnonzero(cf == c1)
+            if not i1.size:
+                continue
+            t1 = cKDTree(centre[i1])
+            for c2, (idx, tree) in enumerate(self.trees()):
+                if tree is None:
+                    continue
+                reach = max(self._upper(c1), self._upper(c2)) * (1 + _EPS) + hd
+                m = t1.sparse_distance_matrix(tree, reach, output_type="ndarray")
+                a, q = i1[m["i"]], idx[m["j"]]
+                far = np.abs(self.points[q] - centre[a]) + half[a]
+                d2 = np.einsum("ij,ij->i", far, far)
+                lim = np.maximum(self.radii[q], rlo[a])
+                out[a[d2 <= lim * lim * (1 - _EPS)]] = True
         return out
 
 
@@ -490,29 +527,12 @@ def _radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> 
     return np.clip(vals * surf.scale, r_w, lam * r_w)
 
 
-def curvature_radius(
-    vol, surf: Isosurface, radius: float, lam: float = 8.0, *, quantile: float = 0.95
-) -> np.ndarray:
-    """Curvature-driven radius field for adaptive sampling, (M, 8) in the normalised unit.
+def _vertex_curvature(vol, surf: Isosurface):
+    """Max |principal curvature| (world units) at the unique grid vertices of the cells.
 
-    At each grid vertex of the surface's cells the maximal principal curvature
-    ``kappa`` of the level set through it is computed from central differences
-    of the volume (gradient ``g`` and Hessian ``H``: the eigenvalues of
-    ``P H P / |g|`` with ``P = I - n n^T``). The radius is ``r * kappa_q / kappa``
-    clipped to ``[r, lam r]``, where ``kappa_q`` is the ``quantile`` of
-    ``kappa`` over those vertices: the most curved ``1 - quantile`` get ``r``,
-    flatter parts up to ``lam r``. Pass it as ``poisson_disk(..., adaptive=...)``.
-
-    >>> import isojax
-    >>> vol = isojax.examples.torus(32)
-    >>> surf = isojax.isosurface(vol, 0.0)
-    >>> field = isojax.curvature_radius(vol, surf, 0.05, 4.0)
-    >>> field.shape == (surf.num_cells, 8), bool((field >= 0.05 - 1e-9).all())
-    (True, True)
+    Returns ``kappa`` (V,), ``ok`` (V,) (nonzero gradient) and ``inv`` (M * 8,)
+    mapping each cell corner to its vertex.
     """
-    r, lam = _check_radius(radius), _check_lam(lam)
-    if not 0 < quantile <= 1:
-        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
     values = np.asarray(vol.values)
     sp = np.asarray(vol.spacing, np.float64)
     shape = np.array(values.shape)
@@ -544,7 +564,34 @@ def curvature_radius(
     proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
     s = proj @ h @ proj
     kappa = np.where(ok, np.abs(np.linalg.eigvalsh(s)).max(axis=1) / np.where(ok, gn, 1.0), 0.0)
-    kappa *= vol.scale  # per normalised unit
+    return kappa, ok, inv
+
+
+def curvature_radius(
+    vol, surf: Isosurface, radius: float, lam: float = 8.0, *, quantile: float = 0.95
+) -> np.ndarray:
+    """Curvature-driven radius field for adaptive sampling, (M, 8) in the normalised unit.
+
+    At each grid vertex of the surface's cells the maximal principal curvature
+    ``kappa`` of the level set through it is computed from central differences
+    of the volume (gradient ``g`` and Hessian ``H``: the eigenvalues of
+    ``P H P / |g|`` with ``P = I - n n^T``). The radius is ``r * kappa_q / kappa``
+    clipped to ``[r, lam r]``, where ``kappa_q`` is the ``quantile`` of
+    ``kappa`` over those vertices: the most curved ``1 - quantile`` get ``r``,
+    flatter parts up to ``lam r``. Pass it as ``poisson_disk(..., adaptive=...)``.
+
+    >>> import isojax
+    >>> vol = isojax.examples.torus(32)
+    >>> surf = isojax.isosurface(vol, 0.0)
+    >>> field = isojax.curvature_radius(vol, surf, 0.05, 4.0)
+    >>> field.shape == (surf.num_cells, 8), bool((field >= 0.05 - 1e-9).all())
+    (True, True)
+    """
+    r, lam = _check_radius(radius), _check_lam(lam)
+    if not 0 < quantile <= 1:
+        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
+    kappa, ok, inv = _vertex_curvature(vol, surf)
+    kappa = kappa * vol.scale  # per normalised unit
     kq = float(np.quantile(kappa[ok], quantile)) if np.any(ok) else 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         rad = np.where(kappa > 0, r * kq / kappa, lam * r)
@@ -682,6 +729,7 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
             f"{expect * _BYTES_PER_POINT / 2**30:.1f} GiB: choose a larger radius"
         )
     pack = _Packing(r_w, lam)
+    chunk = int(min(1 << 16, max(64, 2 * expect)))
     ssize = K.to_numpy(surf.size).astype(np.float64)
     sorg = K.to_numpy(surf.origin).astype(np.float64)
 
@@ -698,7 +746,7 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
 
     def add(pts, rad):
         nonlocal conflicts
-        got = pack.add(pts, rad)
+        got = pack.add(pts, rad, chunk)
         conflicts += pts.shape[0] - got
         if progress is not None:
             progress(pack.points.shape[0])
@@ -731,6 +779,8 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
 
     def prune(fr, fresh):
         """Drop the fragments one disk covers (``fresh``: look up their samples anew)."""
+        if field is not None:
+            return fr.take(~pack.covered_all(fr.org, fr.size, fr.rlo()))
         if fresh or fr.nb is None:
             fr = dataclasses.replace(fr, nb=pack.near(fr.org, fr.size))
         return fr.take(~pack.covered(fr.org, fr.size, fr.rlo(), fr.nb))

@@ -1,0 +1,367 @@
+"""Maximal Poisson-disk sampling: spacing, maximality, exactness of the batched dart thrower."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy import stats
+from scipy.spatial import cKDTree
+
+import isojax
+from isojax import poisson as P
+
+P_MIN = 1e-4
+# 2-D random sequential adsorption of disks saturates at coverage 0.547069 of
+# disks of radius r/2 (Hinrichsen, Feder and Jossang 1986; Torquato et al. 2006)
+THETA_JAMMING = 0.547069
+
+
+def min_distance_ratio(pd):
+    """Smallest |p - q| / max(r_p, r_q) over all pairs (brute-force O(n^2) for small sets)."""
+    pts, rad = pd.points, pd.radii
+    tree = cKDTree(pts)
+    pairs = tree.query_pairs(2.0 * rad.max(), output_type="ndarray")
+    if not pairs.size:
+        return math.inf
+    d = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
+    return float(np.min(d / np.maximum(rad[pairs[:, 0]], rad[pairs[:, 1]])))
+
+
+def sequential_reference(points, radii):
+    """Plain sequential dart throwing: a dart is kept iff no earlier kept dart conflicts."""
+    acc = []
+    for i in range(points.shape[0]):
+        ok = True
+        for j in acc:
+            lim = max(radii[i], radii[j])
+            if np.sum((points[i] - points[j]) ** 2) < lim * lim * (1 + P._EPS):
+                ok = False
+                break
+        if ok:
+            acc.append(i)
+    return np.array(acc, dtype=np.int64)
+
+
+@pytest.fixture(scope="module")
+def sphere_surf():
+    return isojax.isosurface(isojax.examples.sphere(48), 0.0)
+
+
+@pytest.fixture(scope="module")
+def torus_surf():
+    return isojax.isosurface(isojax.examples.torus(64), 0.0)
+
+
+# ------------------------------------------------------------------ spacing and maximality
+
+
+@pytest.mark.parametrize("r", [0.05, 0.02])
+def test_uniform_spacing_and_coverage(sphere_surf, r):
+    pd, info = isojax.poisson_disk(jax.random.key(1), sphere_surf, radius=r)
+    r_w = r * sphere_surf.scale
+    assert not cKDTree(pd.points).query_pairs(r_w)  # min distance >= r
+    assert info.maximal and info.remaining == 0 and info.fragments[-1] == 0
+    cov = isojax.coverage(jax.random.key(2), pd, sphere_surf, n=1_000_000)
+    assert cov.points == 1_000_000
+    assert cov.ratio <= 1.0 + 1e-6, cov
+    assert 0.9 < cov.ratio  # a maximal set has holes of radius close to r
+    assert cov.distance == pytest.approx(cov.ratio * r_w)
+    # the counts add up to the darts (the paper's Table 1 columns)
+    assert info.count == len(pd) == info.accepted
+    assert info.proposals == info.out_of_cell + info.rejected + info.conflicts + info.accepted
+    assert info.out_of_cell_fraction + info.rejected_fraction + info.conflict_fraction + (
+        info.accepted_fraction
+    ) == pytest.approx(1.0)
+    # points lie on the surface: |p| = R up to the interpolant's error
+    radius = np.linalg.norm(pd.points, axis=1)
+    assert np.all(np.abs(radius - 0.4) < 2e-3)
+    np.testing.assert_allclose(pd.radii, r_w)
+
+
+def test_torus_maximal_points_on_surface(torus_surf):
+    pd, info = isojax.poisson_disk(jax.random.key(3), torus_surf, radius=0.03)
+    assert info.maximal
+    assert min_distance_ratio(pd) >= 1.0
+    assert isojax.coverage(jax.random.key(4), pd, torus_surf, n=200_000).ratio <= 1.0 + 1e-6
+    x, y, z = pd.points.T
+    tube = np.hypot(np.hypot(x, y) - 0.3, z)
+    assert np.all(np.abs(tube - 0.1) < 3e-3)
+
+
+def test_voxels_larger_than_r():
+    """r below the voxel size: fragments start below the voxel level."""
+    surf = isojax.isosurface(isojax.examples.sphere(12), 0.0)
+    pd, info = isojax.poisson_disk(jax.random.key(5), surf, radius=0.03)
+    assert info.maximal
+    assert not cKDTree(pd.points).query_pairs(0.03 * surf.scale)
+    assert isojax.coverage(jax.random.key(6), pd, surf, n=300_000).ratio <= 1.0 + 1e-6
+
+
+def test_anisotropic_voxels_headsq_like():
+    vol = isojax.examples.sphere(32)
+    vals = vol.values[:, :, ::2]  # z spacing doubled
+    aniso = isojax.Volume(vals, spacing=(1.0, 1.0, 2.0))
+    surf = isojax.isosurface(aniso, 0.0)
+    r = 0.04
+    pd, info = isojax.poisson_disk(jax.random.key(7), surf, radius=r)
+    assert info.maximal
+    assert not cKDTree(pd.points).query_pairs(r * surf.scale)
+    assert isojax.coverage(jax.random.key(8), pd, surf, n=300_000).ratio <= 1.0 + 1e-6
+
+
+def test_open_surface_plane():
+    surf = isojax.isosurface(isojax.examples.plane_cell(), 1.5)
+    pd, info = isojax.poisson_disk(jax.random.key(9), surf, radius=0.1)
+    assert info.maximal
+    np.testing.assert_allclose(pd.points.sum(axis=1), 1.5, atol=1e-5)
+    assert not cKDTree(pd.points).query_pairs(0.1 * surf.scale)
+    assert isojax.coverage(jax.random.key(10), pd, surf, n=200_000).ratio <= 1.0 + 1e-6
+
+
+def test_radius_larger_than_object(sphere_surf):
+    pd, info = isojax.poisson_disk(jax.random.key(0), sphere_surf, radius=5.0)
+    assert len(pd) == 1 and info.maximal
+    assert isojax.coverage(jax.random.key(1), pd, sphere_surf, n=10_000).ratio <= 1.0
+
+
+# ------------------------------------------------------------------ exactness
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 300),
+    lam=st.sampled_from([1.0, 2.0, 5.0]),
+    existing=st.integers(0, 40),
+)
+def test_batched_darts_equal_sequential(seed, n, lam, existing):
+    """The batch resolver is exactly sequential dart throwing (vs a brute-force O(n^2) loop)."""
+    rng = np.random.default_rng(seed)
+    r = 0.08
+    pts = rng.random((existing + n, 3)) * np.array([1.0, 1.0, 0.2])
+    rad = r * (1.0 + (lam - 1.0) * rng.random(existing + n))
+    ref = sequential_reference(pts, rad)
+    pack = P._Packing(r, lam)
+    pack.add(pts[:existing], rad[:existing])
+    pack.add(pts[existing:], rad[existing:])
+    np.testing.assert_array_equal(pack.points, pts[ref])
+    np.testing.assert_array_equal(pack.radii, rad[ref])
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 200), p=st.floats(0.0, 0.2))
+def test_greedy_is_sequential_on_random_graphs(seed, n, p):
+    rng = np.random.default_rng(seed)
+    adj = np.triu(rng.random((n, n)) < p, 1)
+    lo, hi = np.nonzero(adj)
+    got = P._greedy(n, lo, hi)
+    want = np.zeros(n, bool)
+    for j in range(n):
+        want[j] = not np.any(want[:j] & adj[:j, j])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_saturation_density_matches_rsa(sphere_surf):
+    """Counts of maximal sets on a sphere match 2-D RSA jamming; a non-maximal thrower fails."""
+    r = 0.03
+    area = float(isojax.integrate(jax.random.key(0), sphere_surf, 1 << 20).value)
+    expect = THETA_JAMMING * area / (math.pi * (0.5 * r * sphere_surf.scale) ** 2)
+    counts = np.array(
+        [len(isojax.poisson_disk(jax.random.key(s), sphere_surf, radius=r)[0]) for s in range(12)]
+    )
+    # jammed RSA counts fluctuate far less than Poisson counts; curvature and
+    # finite size move the mean by well under 1 % at R / r = 13
+    assert abs(counts.mean() / expect - 1) < 0.01, (counts.mean(), expect)
+    t = stats.ttest_1samp(counts, expect * 1.0)
+    assert t.pvalue > P_MIN or abs(counts.mean() / expect - 1) < 0.004
+
+    # negative control: initial darts only (the paper's "stop after many misses"
+    # without gap filling) leaves holes: far fewer points, coverage > r
+    r_w = r * sphere_surf.scale
+    pts, _ = isojax.sample(jax.random.key(99), sphere_surf, int(3 * expect))
+    pack = P._Packing(r_w, 1.0)
+    pack.add(pts.astype(np.float64), np.full(pts.shape[0], r_w))
+    assert len(pack.points) < 0.97 * expect
+    bad = isojax.PoissonDisk(pack.points, pack.radii, r, 1.0, sphere_surf.scale)
+    assert isojax.coverage(jax.random.key(3), bad, sphere_surf, n=200_000).ratio > 1.0
+
+
+def test_deterministic_per_key(torus_surf):
+    a, ia = isojax.poisson_disk(jax.random.key(11), torus_surf, radius=0.04)
+    b, ib = isojax.poisson_disk(jax.random.key(11), torus_surf, radius=0.04)
+    c, _ = isojax.poisson_disk(jax.random.key(12), torus_surf, radius=0.04)
+    np.testing.assert_array_equal(a.points, b.points)
+    assert ia.fragments == ib.fragments and ia.proposals == ib.proposals
+    assert a.points.shape != c.points.shape or not np.array_equal(a.points, c.points)
+
+
+# ------------------------------------------------------------------ fragments
+
+
+def test_refine_matches_trilinear():
+    rng = np.random.default_rng(0)
+    vals = rng.normal(size=(5, 8))
+    kids = P._refine(vals)
+    for ch in range(8):
+        off = P._OFF[ch] * 0.5
+        for k in range(8):
+            t = off + 0.5 * P._OFF[k]
+            want = P._trilinear(vals, np.broadcast_to(t, (5, 3)))
+            np.testing.assert_allclose(kids[:, ch, k], want, rtol=1e-12, atol=1e-12)
+
+
+def test_covered_boxes_are_covered():
+    """Every point of a box declared covered is within r of the covering sample."""
+    rng = np.random.default_rng(1)
+    r = 0.1
+    pack = P._Packing(r, 1.0)
+    pack.add(rng.random((400, 3)), np.full(400, r))
+    org = rng.random((3000, 3))
+    size = rng.random((3000, 3)) * 0.06
+    nb = pack.near(org, size)
+    cov = pack.covered(org, size, None, nb)
+    assert cov.any() and not cov.all()
+    tree = cKDTree(pack.points)
+    for i in np.flatnonzero(cov)[:300]:
+        x = org[i] + size[i] * rng.random((200, 3))
+        corners = org[i] + size[i] * P._OFF
+        assert np.max(tree.query(x)[0]) <= r
+        assert np.max(tree.query(corners)[0]) <= r
+
+
+# ------------------------------------------------------------------ adaptive
+
+
+def test_adaptive_function_rule_and_coverage(torus_surf):
+    def radius(p):
+        return 0.02 + 0.06 * (p[:, 0] + 0.5)
+
+    pd, info = isojax.poisson_disk(
+        jax.random.key(13), torus_surf, radius=0.02, adaptive=radius, lam=4.0
+    )
+    s = torus_surf.scale
+    assert info.maximal and pd.adaptive
+    assert pd.radii.min() >= 0.02 * s * (1 - 1e-12) and pd.radii.max() <= 0.08 * s * (1 + 1e-12)
+    want = np.clip(0.02 + 0.06 * (pd.points[:, 0] + 0.5), 0.02, 0.08) * s
+    np.testing.assert_allclose(pd.radii, want, rtol=0.05)  # trilinear on the grid
+    assert min_distance_ratio(pd) >= 1.0  # the paper's rule max(r_p, r_q)
+    cov = isojax.coverage(jax.random.key(14), pd, torus_surf, n=300_000)
+    assert cov.ratio <= 1.0 + 1e-6
+    # radii vary: more points per area where r is small
+    left = np.sum(pd.points[:, 0] < -0.2)
+    right = np.sum(pd.points[:, 0] > 0.2)
+    assert left > 2 * right
+
+
+def test_vertex_curvature_of_sphere():
+    """Level sets of a sphere distance field through a vertex p are spheres of radius |p|."""
+    vol = isojax.examples.sphere(48)
+    surf = isojax.isosurface(vol, 0.0)
+    kappa, ok, inv = P._vertex_curvature(vol, surf)
+    org = np.asarray(surf.origin, np.float64)
+    size = np.asarray(surf.size, np.float64)
+    corner = (org[:, None, :] + size[:, None, :] * P._OFF[None]).reshape(-1, 3)
+    dist = np.linalg.norm(corner, axis=1)
+    np.testing.assert_allclose(kappa[inv], 1.0 / dist, rtol=0.02)
+    assert ok.all()
+
+
+def test_curvature_radius_field():
+    vol = isojax.examples.torus(48)
+    surf = isojax.isosurface(vol, 0.0)
+    field = isojax.curvature_radius(vol, surf, 0.01, 8.0)
+    assert field.shape == (surf.num_cells, 8)
+    assert field.min() >= 0.01 and field.max() <= 0.08
+    # an ellipsoid: max principal curvature a/c^2 = 10 at the x tips, b/c^2 ~ 1.2 at
+    # the z poles; radius ~ 1/kappa, so the poles get radii several times the tips'
+    g = np.mgrid[-1:1:40j, -1:1:40j, -1:1:40j] / np.array([0.9, 0.5, 0.3])[:, None, None, None]
+    ell = isojax.Volume(np.sqrt((g**2).sum(0)) - 1.0)
+    es = isojax.isosurface(ell, 0.0)
+    f = isojax.curvature_radius(ell, es, 0.01, 8.0)
+    pd, info = isojax.poisson_disk(jax.random.key(15), es, radius=0.01, adaptive=f, lam=8.0)
+    assert info.maximal and min_distance_ratio(pd) >= 1.0
+    u = pd.points / np.abs(pd.points).max(axis=0)
+    tips = pd.radii[np.abs(u[:, 0]) > 0.95]
+    poles = pd.radii[np.abs(u[:, 2]) > 0.95]
+    assert tips.size and poles.size
+    assert poles.mean() > 3 * tips.mean()
+    assert isojax.coverage(jax.random.key(16), pd, es, n=200_000).ratio <= 1.0 + 1e-6
+
+
+# ------------------------------------------------------------------ count mode
+
+
+def test_count_mode_within_one_percent(torus_surf):
+    pd, info = isojax.poisson_disk(jax.random.key(16), torus_surf, count=1500)
+    assert abs(len(pd) - 1500) <= 15
+    assert info.maximal
+    assert not cKDTree(pd.points).query_pairs(info.radius * torus_surf.scale)
+    assert pd.radius == info.radius
+
+
+# ------------------------------------------------------------------ bad input
+
+
+@pytest.mark.parametrize("r", [0.0, -0.1, float("nan"), float("inf")])
+def test_bad_radius(sphere_surf, r):
+    with pytest.raises(ValueError, match="radius"):
+        isojax.poisson_disk(jax.random.key(0), sphere_surf, radius=r)
+
+
+def test_bad_arguments(sphere_surf):
+    k = jax.random.key(0)
+    with pytest.raises(TypeError, match="radius"):
+        isojax.poisson_disk(k, sphere_surf, radius="big")
+    with pytest.raises(TypeError, match="exactly one"):
+        isojax.poisson_disk(k, sphere_surf)
+    with pytest.raises(TypeError, match="exactly one"):
+        isojax.poisson_disk(k, sphere_surf, radius=0.1, count=10)
+    with pytest.raises(ValueError, match="count"):
+        isojax.poisson_disk(k, sphere_surf, count=0)
+    with pytest.raises(ValueError, match="lam"):
+        isojax.poisson_disk(
+            k, sphere_surf, radius=0.1, adaptive=lambda p: p[:, 0] * 0 + 0.1, lam=0.5
+        )
+    with pytest.raises(TypeError, match="curvature_radius"):
+        isojax.poisson_disk(k, sphere_surf, radius=0.1, adaptive=True)
+    with pytest.raises(ValueError, match="NaN"):
+        isojax.poisson_disk(k, sphere_surf, radius=0.1, adaptive=lambda p: p[:, 0] * np.nan)
+    with pytest.raises(ValueError, match="shape"):
+        isojax.poisson_disk(k, sphere_surf, radius=0.1, adaptive=np.ones((3, 8)))
+    with pytest.raises(ValueError, match="one radius per point"):
+        isojax.poisson_disk(k, sphere_surf, radius=0.1, adaptive=lambda p: np.ones(3))
+    with pytest.raises(TypeError, match="key"):
+        isojax.poisson_disk(0, sphere_surf, radius=0.1)
+    with pytest.raises(TypeError, match="PoissonDisk"):
+        isojax.coverage(k, np.zeros((3, 3)), sphere_surf)
+
+
+def test_radius_too_small_refused_up_front(sphere_surf):
+    with pytest.raises(ValueError, match=r"about .* points .* GiB"):
+        isojax.poisson_disk(jax.random.key(0), sphere_surf, radius=1e-6)
+
+
+def test_empty_surface():
+    surf = isojax.isosurface(isojax.examples.sphere(16), 10.0)
+    with pytest.raises(isojax.EmptySurfaceError):
+        isojax.poisson_disk(jax.random.key(0), surf, radius=0.1)
+
+
+# ------------------------------------------------------------------ random volumes
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), r=st.floats(0.04, 0.3))
+def test_random_volumes(seed, r):
+    rng = np.random.default_rng(seed)
+    vol = isojax.Volume(rng.normal(size=(6, 6, 6)))
+    surf = isojax.isosurface(vol, float(rng.normal(scale=0.3)))
+    if surf.is_empty:
+        return
+    pd, info = isojax.poisson_disk(jax.random.key(seed), surf, radius=r)
+    assert info.maximal
+    assert not cKDTree(pd.points).query_pairs(r * surf.scale)
+    assert isojax.coverage(jax.random.key(1), pd, surf, n=100_000).ratio <= 1.0 + 1e-6
