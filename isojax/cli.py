@@ -1,4 +1,4 @@
-"""Command-line interface: ``isojax sample``, ``isojax area``, ``isojax examples``.
+"""Command-line interface: ``isojax sample``, ``area``, ``poisson-disk``, ``examples``.
 
 ::
 
@@ -7,6 +7,8 @@
                   [--regions bbox|tiles|face] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz)
                   [--quiet]
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
+    isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
+                  [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
     isojax examples
 
 ``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
@@ -137,6 +139,38 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     pa.set_defaults(func=_cmd_area)
 
+    pp = sub.add_parser(
+        "poisson-disk", help="maximal Poisson-disk sampling (uniform or curvature-adaptive)"
+    )
+    add_volume_args(pp)
+    size = pp.add_mutually_exclusive_group(required=True)
+    size.add_argument(
+        "-r",
+        "--radius",
+        type=float,
+        metavar="R",
+        help="disk radius in the normalised unit (the volume's longest box edge = 1)",
+    )
+    size.add_argument(
+        "--count", type=_count, metavar="N", help="search the radius that gives N points (1 %%)"
+    )
+    pp.add_argument(
+        "--adaptive",
+        action="store_true",
+        help="radii from the surface curvature, in [R, LAM * R] (isojax.curvature_radius)",
+    )
+    pp.add_argument("--lam", type=float, default=8.0, metavar="LAM", help="max/min radius (8)")
+    pp.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT",
+        help="output file: .npz (points, radii, level, radius), .ply (binary, x y z radius) "
+        "or .xyz (text 'x y z radius')",
+    )
+    pp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    pp.set_defaults(func=_cmd_poisson)
+
     pe = sub.add_parser("examples", help="list the built-in example volumes")
     pe.set_defaults(func=_cmd_examples)
     return parser
@@ -231,21 +265,22 @@ def _output_format(path: str) -> str:
     return suffix
 
 
-def write_ply(path, points: np.ndarray, normals: np.ndarray) -> None:
-    """Binary little-endian PLY point cloud with float x y z nx ny nz."""
+def write_ply(path, points: np.ndarray, normals: np.ndarray | None = None, **scalars) -> None:
+    """Binary little-endian PLY point cloud: float x y z [nx ny nz] [scalars...]."""
     n = int(points.shape[0])
-    rec = np.empty(n, dtype=[(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")])
+    names = list("xyz") + (["nx", "ny", "nz"] if normals is not None else []) + list(scalars)
+    rec = np.empty(n, dtype=[(c, "<f4") for c in names])
     for i, c in enumerate("xyz"):
         rec[c] = points[:, i]
-        rec["n" + c] = normals[:, i]
+        if normals is not None:
+            rec["n" + c] = normals[:, i]
+    for name, values in scalars.items():
+        rec[name] = values
     header = (
         "ply\n"
         "format binary_little_endian 1.0\n"
         "comment written by isojax\n"
-        f"element vertex {n}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property float nx\nproperty float ny\nproperty float nz\n"
-        "end_header\n"
+        f"element vertex {n}\n" + "".join(f"property float {c}\n" for c in names) + "end_header\n"
     )
     with open(path, "wb") as f:
         f.write(header.encode("ascii"))
@@ -267,7 +302,7 @@ def _write(path: str, fmt: str, points, normals, level: float) -> None:
 class _Progress:
     """A tqdm bar fed with the cumulative point count."""
 
-    def __init__(self, total: int):
+    def __init__(self, total: int | None):
         from tqdm import tqdm
 
         self.bar = tqdm(total=total, unit="pt", unit_scale=True, file=sys.stderr)
@@ -348,6 +383,66 @@ def _cmd_area(args) -> int:
     print(f"area = {value:.6g} ± {se:.2g} (world units^2)")
     print(f"boundary cells: {cells}")
     print(f"area = {value / s2:.6g} ± {se / s2:.2g} (normalised unit^2, scale = {surf.scale:g})")
+    return 0
+
+
+def _cmd_poisson(args) -> int:
+    import jax
+
+    import isojax
+
+    fmt = _output_format(args.output)  # before any work
+    _check_seed(args.seed)
+    if args.count is not None:
+        _check_n(args.count, "--count")
+    vol, surf, level = _load_surface(args)
+    key = jax.random.key(args.seed)
+    adaptive = None
+    if args.adaptive:
+        if args.radius is None:
+            raise CLIError("--adaptive needs a base radius -r (not --count)")
+        adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam)
+    progress = None if args.quiet else _Progress(args.count)
+    try:
+        pd, info = isojax.poisson_disk(
+            key,
+            surf,
+            args.radius,
+            count=args.count,
+            adaptive=adaptive,
+            lam=args.lam,
+            progress=progress,
+        )
+    finally:
+        if progress is not None:
+            progress.close()
+    points = np.asarray(pd.points, np.float32)
+    radii = np.asarray(pd.radii, np.float32)
+    if fmt == ".npz":
+        with open(args.output, "wb") as f:
+            np.savez(
+                f,
+                points=pd.points,
+                radii=pd.radii,
+                level=np.float64(level),
+                radius=np.float64(info.radius),
+            )
+    elif fmt == ".ply":
+        write_ply(args.output, points, radius=radii)
+    else:
+        np.savetxt(args.output, np.concatenate([points, radii[:, None]], axis=1), fmt="%.9g")
+    state = "maximal" if info.maximal else f"NOT maximal: {info.remaining} fragments left"
+    print(
+        f"{info.count} points -> {args.output} (r = {info.radius:.6g} normalised, "
+        f"{info.radius * surf.scale:.6g} world; {state})"
+    )
+    print(
+        f"darts {info.proposals}: out of cell {100 * info.out_of_cell_fraction:.2f}%, "
+        f"rejected {100 * info.rejected_fraction:.2f}%, conflicts "
+        f"{100 * info.conflict_fraction:.2f}%, accepted {100 * info.accepted_fraction:.2f}%; "
+        f"{info.iterations} gap-filling iterations; {info.seconds:.3g} s, "
+        f"{info.points_per_second:,.0f} points/s"
+    )
     return 0
 
 

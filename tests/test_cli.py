@@ -24,6 +24,18 @@ def run(capsys, *argv):
     return code, out, err
 
 
+def read_ply_props(path):
+    with open(path, "rb") as f:
+        lines = []
+        while True:
+            line = f.readline().decode("ascii").strip()
+            lines.append(line)
+            if line == "end_header":
+                break
+        props = [ln.split()[2] for ln in lines if ln.startswith("property float")]
+        return np.fromfile(f, dtype=[(p, "<f4") for p in props])
+
+
 def read_ply(path):
     with open(path, "rb") as f:
         lines = []
@@ -121,6 +133,49 @@ def test_area_sphere(tmp_path, capsys):
     code, out2, err = run(capsys, "area", path, "--level", 0, "--spacing", h, h, h, "-n", 200_000)
     assert code == 0, err
     assert out2.splitlines()[:2] == out.splitlines()[:2]
+
+
+def test_poisson_disk(tmp_path, capsys):
+    from scipy.spatial import cKDTree
+
+    out = tmp_path / "pd.npz"
+    code, stdout, err = run(capsys, "poisson-disk", "sphere", "-r", 0.08, "-o", out, "-q")
+    assert code == 0, err
+    assert "maximal" in stdout and "points/s" in stdout and "conflicts" in stdout
+    with np.load(out) as f:
+        pts, radii = f["points"], f["radii"]
+        assert float(f["radius"]) == 0.08
+    assert not cKDTree(pts).query_pairs(0.08)  # the sphere example's scale is 1
+    np.testing.assert_allclose(radii, 0.08)
+    np.testing.assert_allclose(np.linalg.norm(pts, axis=1), RADIUS, atol=0.02)
+    ply = tmp_path / "pd.ply"
+    code, _, err = run(capsys, "poisson-disk", "sphere", "--count", 60, "-o", ply, "-q")
+    assert code == 0, err
+    rec = read_ply_props(ply)
+    assert rec.dtype.names == ("x", "y", "z", "radius")
+    assert abs(rec.shape[0] - 60) <= 1
+    xyz = tmp_path / "pd.xyz"
+    code, _, err = run(
+        capsys, "poisson-disk", "torus", "-r", 0.05, "--adaptive", "--lam", 3, "-o", xyz, "-q"
+    )
+    assert code == 0, err
+    rad = np.loadtxt(xyz)[:, 3]
+    assert rad.min() >= 0.05 - 1e-6 and rad.max() <= 0.15 + 1e-6
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["-r", "-1"], "radius must be a positive"),
+        (["-r", "0.1", "--adaptive", "--lam", "0.5"], "lam must be"),
+        (["--count", "10", "--adaptive"], "--adaptive needs a base radius"),
+        (["-r", "1e-7"], "choose a larger radius"),
+    ],
+)
+def test_poisson_disk_errors(tmp_path, capsys, args, message):
+    code, _, err = run(capsys, "poisson-disk", "sphere", *args, "-o", tmp_path / "x.npz", "-q")
+    assert code == 2
+    assert message in err and "isojax: error:" in err
 
 
 def test_examples(capsys):
