@@ -418,13 +418,16 @@ def _meets(vals: np.ndarray) -> np.ndarray:
 def _split(fr: _Fragments) -> _Fragments:
     """The 8 children of every fragment that meet the surface."""
     vals = _refine(fr.vals).reshape(-1, 8)
-    rad = None if fr.rad is None else _refine(fr.rad).reshape(-1, 8)
-    size = np.repeat(0.5 * fr.size, 8, axis=0)
-    org = (fr.org[:, None, :] + 0.5 * fr.size[:, None, :] * _OFF[None]).reshape(-1, 3)
-    keep = _meets(vals)
-    nb = None if fr.nb is None else np.repeat(fr.nb, 8, axis=0)[keep]
+    keep = np.flatnonzero(_meets(vals))
+    parent, child = keep >> 3, keep & 7
+    half = 0.5 * fr.size[parent]
     return _Fragments(
-        org[keep], size[keep], vals[keep], None if rad is None else rad[keep], fr.depth + 1, nb
+        fr.org[parent] + half * _OFF[child],
+        half,
+        vals[keep],
+        None if fr.rad is None else _refine(fr.rad[parent])[np.arange(keep.size), child],
+        fr.depth + 1,
+        None if fr.nb is None else fr.nb[parent],
     )
 
 

@@ -160,7 +160,7 @@ def build_table(
     """Region table of any list of trilinear boxes (numpy arrays, as in an Isosurface).
 
     Used for voxels and for Poisson-disk fragments alike. ``valid=None``: all rows.
-    ``coarse=True`` pads chunks and slots to a few sizes only (powers of 8), so that
+    ``coarse=True`` pads chunks and slots to a few sizes only (powers of 4), so that
     tables of changing size (gap-filling fragments) reuse compiled kernels.
     Raises :class:`EmptySurfaceError` if no region has positive mass.
     """
@@ -171,25 +171,29 @@ def build_table(
     chunk = min(_CHUNK_CELLS, 1 << max(0, math.ceil(math.log2(max(m, 1)))))
     if coarse:
         chunk = _CHUNK_CELLS if m > _CHUNK_CELLS // 4 else _CHUNK_CELLS // 8
-    rows_l, weight_l, cell_l = [], [], []
+
+    def take(x, fill, i0, i1):
+        out = np.full((chunk,) + x.shape[1:], fill, np.float32 if x.dtype != bool else bool)
+        out[: i1 - i0] = x[i0:i1]
+        return jnp.asarray(out)
+
+    # dispatch every chunk first (JAX runs them asynchronously), then collect
+    launched = []
     for i0 in range(0, m, chunk):
         i1 = min(m, i0 + chunk)
-
-        def take(x, fill, i0=i0, i1=i1):
-            out = np.full((chunk,) + x.shape[1:], fill, np.float32 if x.dtype != bool else bool)
-            out[: i1 - i0] = x[i0:i1]
-            return jnp.asarray(out)
-
         rows, weight, _ = K.cell_regions(
-            take(corners, 0.0),
-            take(origin, 0.0),
-            take(size, 1.0),
+            take(corners, 0.0, i0, i1),
+            take(origin, 0.0, i0, i1),
+            take(size, 1.0, i0, i1),
             jnp.float32(level),
-            take(valid, False),
+            take(valid, False, i0, i1),
             regions=regions,
             tiles=tiles,
             weights=weights,
         )
+        launched.append((i0, rows, weight))
+    rows_l, weight_l, cell_l = [], [], []
+    for i0, rows, weight in launched:
         rows = K.to_numpy(rows).reshape(-1, K.ROW)
         weight = K.to_numpy(weight).ravel()
         keep = np.flatnonzero(weight > 0)
@@ -202,12 +206,13 @@ def build_table(
         raise EmptySurfaceError("no proposal region of the isosurface has positive area")
     log2 = max(1, math.ceil(math.log2(weight.size)))
     if coarse:
-        log2 = max(12, 3 * math.ceil(log2 / 3))
+        log2 = max(12, 2 * math.ceil(log2 / 2))
     prob, alias = alias_table(weight, log2)
     # pad to the slot count: tables of similar size share one compiled kernel
-    rows = np.concatenate([rows, np.zeros(((1 << log2) - rows.shape[0], K.ROW), np.float32)])
+    cols = np.zeros((K.ROW, 1 << log2), np.float32)
+    cols[:, : rows.shape[0]] = rows.T
     return RegionTable(
-        cols=tuple(jnp.asarray(np.ascontiguousarray(rows[:, i])) for i in range(K.ROW)),
+        cols=tuple(jnp.asarray(c) for c in cols),
         weight=weight,
         cell=np.concatenate(cell_l),
         prob=jnp.asarray(prob),
