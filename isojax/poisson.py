@@ -390,12 +390,12 @@ def _corner_offsets() -> np.ndarray:
 _OFF = _corner_offsets()
 
 
-def _refine(vals: np.ndarray) -> np.ndarray:
-    """(F, 8) corner values -> (F, 8 children, 8) corner values of the 8 half-size boxes.
+def _grid27(vals: np.ndarray) -> np.ndarray:
+    """(F, 8) corner values -> (F, 3, 3, 3) values at the corners of the 8 half-size boxes.
 
     The trilinear interpolant restricted to a sub-box is trilinear with the
     interpolated corner values; at the midpoints of a 2x2x2 block those are
-    averages along each axis in turn.
+    averages along each axis in turn. Axes are ``[F, z, y, x]``.
     """
     f = vals.reshape(-1, 2, 2, 2)  # [F, dz, dy, dx]
     g = np.empty((f.shape[0], 3, 3, 3))
@@ -403,29 +403,40 @@ def _refine(vals: np.ndarray) -> np.ndarray:
     g[:, 1, ::2, ::2] = 0.5 * (f[:, 0] + f[:, 1])
     g[:, :, 1, ::2] = 0.5 * (g[:, :, 0, ::2] + g[:, :, 2, ::2])
     g[:, :, :, 1] = 0.5 * (g[:, :, :, 0] + g[:, :, :, 2])
-    out = np.empty((f.shape[0], 8, 8))
-    for ch in range(8):
-        ex, ey, ez = ch & 1, (ch >> 1) & 1, (ch >> 2) & 1
-        out[:, ch] = g[:, ez : ez + 2, ey : ey + 2, ex : ex + 2].reshape(-1, 8)
+    return g
+
+
+def _children(g: np.ndarray, parent: np.ndarray, child: np.ndarray) -> np.ndarray:
+    """(k, 8) corner values of children ``child`` (0..7) of ``parent`` from the 27-grids."""
+    ex, ey, ez = child & 1, (child >> 1) & 1, (child >> 2) & 1
+    out = np.empty((parent.size, 8))
+    for k in range(8):
+        dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
+        out[:, k] = g[parent, ez + dz, ey + dy, ex + dx]
     return out
 
 
-def _meets(vals: np.ndarray) -> np.ndarray:
-    lo, hi = vals.min(axis=1), vals.max(axis=1)
-    return (lo <= 0) & (hi >= 0) & ~((lo == 0) & (hi == 0))
+def _window(g, op):
+    """op over each 2x2x2 window of the 27-grids: (F, 3, 3, 3) -> (F, 8) by child index."""
+    a = op(g[:, :, :, :-1], g[:, :, :, 1:])
+    a = op(a[:, :, :-1], a[:, :, 1:])
+    a = op(a[:, :-1], a[:, 1:])
+    return a.reshape(-1, 8)  # [F, ez, ey, ex] -> child ex + 2 ey + 4 ez
 
 
 def _split(fr: _Fragments) -> _Fragments:
-    """The 8 children of every fragment that meet the surface."""
-    vals = _refine(fr.vals).reshape(-1, 8)
-    keep = np.flatnonzero(_meets(vals))
+    """The 8 children of every fragment that meet the surface (exact corner test)."""
+    g = _grid27(fr.vals)
+    lo, hi = _window(g, np.minimum), _window(g, np.maximum)
+    keep = np.flatnonzero(((lo <= 0) & (hi >= 0) & ~((lo == 0) & (hi == 0))).ravel())
     parent, child = keep >> 3, keep & 7
     half = 0.5 * fr.size[parent]
+    rad = None if fr.rad is None else _children(_grid27(fr.rad), parent, child)
     return _Fragments(
         fr.org[parent] + half * _OFF[child],
         half,
-        vals[keep],
-        None if fr.rad is None else _refine(fr.rad[parent])[np.arange(keep.size), child],
+        _children(g, parent, child),
+        rad,
         fr.depth + 1,
         None if fr.nb is None else fr.nb[parent],
     )
@@ -793,7 +804,8 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
         fr = prune(_split(fr), False)
     history = [fr.n]
     iterations = 0
-    while fr.n and fr.depth < _MAX_DEPTH:
+    max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
+    while fr.n and fr.depth < _MAX_DEPTH and fr.n <= max_fragments:
         iterations += 1
         try:
             ftab = _fragment_table(fr, weights, regions, tiles)

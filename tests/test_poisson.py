@@ -204,7 +204,11 @@ def test_deterministic_per_key(torus_surf):
 def test_refine_matches_trilinear():
     rng = np.random.default_rng(0)
     vals = rng.normal(size=(5, 8))
-    kids = P._refine(vals)
+    g = P._grid27(vals)
+    parent, child = np.repeat(np.arange(5), 8), np.tile(np.arange(8), 5)
+    kids = P._children(g, parent, child).reshape(5, 8, 8)
+    lo = P._window(g, np.minimum)
+    np.testing.assert_array_equal(lo, kids.min(axis=2))
     for ch in range(8):
         off = P._OFF[ch] * 0.5
         for k in range(8):
