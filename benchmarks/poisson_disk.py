@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import json
 import sys
 import time
@@ -49,6 +50,7 @@ INPUTS = {
     "bunny": ("bunny_ct_half.nrrd", 1000.0),
 }
 RADII = (0.008, 0.005)
+PEERS = ("pymeshlab", "open3d")
 QUICK_INPUTS = ("torus256", "headsq")
 QUICK_RADII = (0.016, 0.01)
 
@@ -178,12 +180,18 @@ def bench_isojax(surf, r, repeat, tester):
     return row
 
 
-def bench_pymeshlab(mesh, r_w, repeat, tester, t_mc):
-    try:
-        import pymeshlab
-    except ImportError as e:
-        print(f"  pymeshlab skipped: cannot import it ({e})")
-        return None
+def import_peers() -> dict:
+    """The peers that can be imported, name -> module; one printed line per missing one."""
+    peers = {}
+    for name in PEERS:
+        try:
+            peers[name] = importlib.import_module(name)
+        except (ImportError, OSError) as e:  # OSError: a missing shared library (libusb)
+            print(f"{name} skipped: cannot import it ({type(e).__name__}: {e})")
+    return peers
+
+
+def bench_pymeshlab(pymeshlab, mesh, r_w, repeat, tester, t_mc):
     # pymeshlab >= 2022.2 names an absolute value PureValue (older: AbsoluteValue)
     absolute = getattr(pymeshlab, "PureValue", None) or pymeshlab.AbsoluteValue
     verts, faces = mesh
@@ -208,12 +216,7 @@ def bench_pymeshlab(mesh, r_w, repeat, tester, t_mc):
     return row
 
 
-def bench_open3d(mesh, count, repeat, tester, t_mc):
-    try:
-        import open3d as o3d
-    except (ImportError, OSError) as e:  # OSError: a missing shared library (libusb)
-        print(f"  open3d skipped: cannot import it ({type(e).__name__}: {e})")
-        return None
+def bench_open3d(o3d, mesh, count, repeat, tester, t_mc):
     verts, faces = mesh
 
     def run(i):
@@ -241,7 +244,7 @@ def bench_open3d(mesh, count, repeat, tester, t_mc):
 # --------------------------------------------------------------------------- one input
 
 
-def run_input(label, vol, level, radii, repeat, n_test):
+def run_input(label, vol, level, radii, repeat, n_test, peers):
     import isojax
 
     load_before = loadavg()
@@ -264,13 +267,12 @@ def run_input(label, vol, level, radii, repeat, n_test):
             flush=True,
         )
         rows = [iso]
-        for bench, arg in (
-            (bench_pymeshlab, r * surf.scale),
-            (bench_open3d, iso["points"]),
-        ):
-            row = bench((verts, faces), arg, repeat, tester, t_mc)
-            if row is None:
-                continue
+        for name, module in peers.items():
+            bench, arg = {
+                "pymeshlab": (bench_pymeshlab, r * surf.scale),
+                "open3d": (bench_open3d, iso["points"]),
+            }[name]
+            row = bench(module, (verts, faces), arg, repeat, tester, t_mc)
             print(
                 f"[{label} r={r:g}] {row['method']:<9} best {row['best_s']:.3f} s, "
                 f"{row['points']:,} points -> {row['points_per_s']:,.0f} points/s, "
@@ -300,7 +302,7 @@ def run_input(label, vol, level, radii, repeat, n_test):
     }
 
 
-def print_table(label, res, repeat, n_test, first_label):
+def print_table(label, res, repeat, n_test, first_label, skipped):
     print()
     print(
         f"== {label}: volume {res['shape']}, level {res['level']:g}, best of {repeat}, "
@@ -337,6 +339,8 @@ def print_table(label, res, repeat, n_test, first_label):
                 f"{x['points_per_s']:>9,.0f} {prep:>8.3f} {x['points'] / prep:>9,.0f}"
             )
         iso = run["rows"][0]
+        for name in skipped:
+            print(f"{name:<10} skipped: cannot be imported")
         print(
             "  (+prep: isojax with isojax.isosurface, peers with marching cubes; "
             f"first s: first call on this surface{first_label(label, r)})"
@@ -415,18 +419,20 @@ def main(argv=None):
         f"inputs {inputs}, radii {radii}, repeat = {args.repeat}, quick = {args.quick}",
         flush=True,
     )
+    peers = import_peers()
+    skipped = [name for name in PEERS if name not in peers]
 
     results = {}
     t0 = time.perf_counter()
     for label, vol, level in load_inputs(inputs, args.quick):
-        results[label] = run_input(label, vol, level, radii, args.repeat, args.test_points)
+        results[label] = run_input(label, vol, level, radii, args.repeat, args.test_points, peers)
     first = next(iter(results), None)
 
     def first_label(label, r):
         return ", includes the JIT compile" if label == first and r == radii[0] else ""
 
     for label, res in results.items():
-        print_table(label, res, args.repeat, args.test_points, first_label)
+        print_table(label, res, args.repeat, args.test_points, first_label, skipped)
     total = time.perf_counter() - t0
     print(f"\ntotal {total:.1f} s")
 
@@ -440,6 +446,7 @@ def main(argv=None):
             "repeat": args.repeat,
             "test_points": args.test_points,
             "quick": args.quick,
+            "skipped_peers": skipped,
             "targets": {"points_per_s": TARGET_RATE, "x_pymeshlab": TARGET_RATIO},
             "results": results,
             "total_s": total,

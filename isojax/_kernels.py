@@ -392,6 +392,47 @@ def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=Tr
     return point, normal, codes, (() if phi is None else phi)
 
 
+@functools.partial(jax.jit, static_argnames=("log2_slots",))
+def box_rows(vals, size, count, slot_bits, coin, thresholds, bounds, *, log2_slots):
+    """Face proposals on a list of equal-size trilinear boxes, without a region table.
+
+    Gap-filling fragments all have the same size within one iteration, so a
+    uniform box is exact: the slot is the top ``log2_slots`` bits of a random
+    word and lanes whose slot is ``>= count`` make no proposal (region -1).
+    The chart axis is ``sum(coin >= thresholds)``; ``thresholds`` are multiples of
+    2**-24 (the coin's resolution), so chart ``a`` has an exactly known
+    probability ``p_a`` and its row's ``bound`` (``p_a C / A_a`` times the weight
+    bound, from the host) makes the accepted density the same for every chart.
+    vals (C, 8) corner values minus the level, size (C, 3) -> the 16 row entries
+    in the box's local frame (origin 0) and the region index (the box, or -1).
+    """
+    slot = (slot_bits >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
+    ok = slot < count
+    box = jnp.where(ok, slot, 0)
+    v = vals[box]
+    h = size[box]
+    axis = (coin >= thresholds[0]).astype(jnp.int32) + (coin >= thresholds[1]).astype(jnp.int32)
+    block = v.reshape(-1, 2, 2, 2)  # [lane, dz, dy, dx]
+    rows = []
+    for a in range(3):
+        # f[iu, iv, it] for chart a (see _UVT), from block[dz, dy, dx]
+        f = jnp.transpose(block, (0, *(3 - i for i in _UVT[a])))
+        al = _bilinear_coeffs(f[:, 0, 0, 0], f[:, 1, 0, 0], f[:, 0, 1, 0], f[:, 1, 1, 0])
+        top = _bilinear_coeffs(f[:, 0, 0, 1], f[:, 1, 0, 1], f[:, 0, 1, 1], f[:, 1, 1, 1])
+        be = tuple(t - s for t, s in zip(top, al, strict=True))
+        uu, vv, tt = _UVT[a]
+        zero = jnp.zeros_like(h[:, 0])
+        rows.append(
+            [*al, *be, zero, h[:, uu], zero, h[:, vv], zero, h[:, tt]]
+            + [jnp.broadcast_to(bounds[a], zero.shape), jnp.full(zero.shape, float(a))]
+        )
+    cols = tuple(
+        jnp.where(axis == 0, r0, jnp.where(axis == 1, r1, r2))
+        for r0, r1, r2 in zip(*rows, strict=True)
+    )
+    return cols, jnp.where(ok, slot, -1)
+
+
 @functools.partial(jax.jit, static_argnames=("batch",))
 def draw_given(seeds, start_lo, *, batch):
     """Uniforms (xi, eta, u) for stratified proposals ``start .. start + batch - 1``."""

@@ -488,6 +488,57 @@ def _propose(table, seeds, start: int, total: int):
     return counts, np.concatenate(pts_l), np.concatenate(reg_l), nl * _LANES
 
 
+def _propose_boxes(fr: _Fragments, weights: str, seeds, start: int, total: float, bounds=None):
+    """Face proposals on equal-size fragments (no region table; see ``K.box_rows``).
+
+    Returns like :func:`_propose`, with region = fragment index; lanes that made
+    no proposal are not counted.
+    """
+    n = fr.n
+    log2 = max(8, math.ceil(math.log2(n)))
+    cap = 1 << log2
+    vals = np.zeros((cap, 8), np.float32)
+    vals[:n] = fr.vals
+    size = np.ones((cap, 3), np.float32)
+    size[:n] = fr.size
+    h = fr.size[0]
+    area = np.array([h[1] * h[2], h[0] * h[2], h[0] * h[1]])
+    q = np.floor(np.cumsum(area)[:2] / area.sum() * 2.0**24) * 2.0**-24
+    p = np.diff(np.concatenate([[0.0], q, [1.0]]))
+    ratio = p / area
+    wmax = 1.0 if weights == "continuous" else 1.0 / K._STEP_THRESHOLD
+    if bounds is None:  # (tests pass others, as a negative control)
+        bounds = wmax * ratio / ratio.min() * (1 + 1e-6)
+    bounds = np.asarray(bounds, np.float32)
+    args = (jnp.asarray(vals), jnp.asarray(size), jnp.int32(n), jnp.asarray(q, jnp.float32))
+    bounds = jnp.asarray(bounds)
+
+    def launch(at):
+        slot, coin, xi, eta, u = K.draw_uniforms(
+            seeds, jnp.uint32(at & 0xFFFFFFFF), jnp.uint32(at >> 32), batch=_LANES
+        )
+        row, region = K.box_rows(*args[:3], slot, coin, args[3], bounds, log2_slots=log2)
+        pts, _, codes, _ = K.evaluate_batch(
+            row, region, xi, eta, u, weights=weights, density=None, normals=False
+        )
+        return codes, pts, region
+
+    nl = max(1, -(-int(total * cap / n) // _LANES))
+    counts = np.zeros(3, np.int64)
+    pts_l, reg_l = [], []
+    pending = launch(start)
+    for i in range(nl):
+        ahead = launch(start + (i + 1) * _LANES) if i + 1 < nl else None
+        codes, pts, region = pending
+        codes, region = K.to_numpy(codes), K.to_numpy(region)
+        counts += np.bincount(codes[region >= 0], minlength=3)
+        idx = np.flatnonzero(codes == 2)
+        pts_l.append(K.to_numpy(pts)[idx])
+        reg_l.append(region[idx])
+        pending = ahead
+    return counts, np.concatenate(pts_l), np.concatenate(reg_l), nl * _LANES
+
+
 def _fragment_table(fr: _Fragments, weights: str, regions: str, tiles: int):
     # local frames: origin 0, so float32 keeps full relative precision at any depth
     return build_table(
@@ -807,14 +858,19 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
     max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
     while fr.n and fr.depth < _MAX_DEPTH and fr.n <= max_fragments:
         iterations += 1
-        try:
-            ftab = _fragment_table(fr, weights, regions, tiles)
-        except EmptySurfaceError:
-            break
-        c, pts, reg, lanes = _propose(ftab, seeds, start, _DARTS_PER_FRAGMENT * fr.n)
+        if np.all(fr.size == fr.size[0]):
+            c, pts, frag, lanes = _propose_boxes(
+                fr, weights, seeds, start, _DARTS_PER_FRAGMENT * fr.n
+            )
+        else:  # boxes of several sizes (a hand-made table): region tables
+            try:
+                ftab = _fragment_table(fr, weights, regions, tiles)
+            except EmptySurfaceError:
+                break
+            c, pts, reg, lanes = _propose(ftab, seeds, start, _DARTS_PER_FRAGMENT * fr.n)
+            frag = ftab.cell[reg]
         counts += c
         start += lanes
-        frag = ftab.cell[reg]
         world = fr.org[frag] + pts.astype(np.float64)
         add(world, radii_of(pts.astype(np.float64), frag, fr.org, fr.size, fr.rad))
         fr = prune(fr, True)

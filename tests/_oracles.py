@@ -19,11 +19,12 @@ def trilinear(corners, x, y, z):
     return out
 
 
-def reference_bin_areas(corners, level, bins=2, res=193):
+def reference_bin_areas(corners, level, bins=2, res=193, scale=(1.0, 1.0, 1.0)):
     """Area of {F = level} in each of bins^3 sub-boxes of the unit cell.
 
     Marching cubes on a fine sampling of the same trilinear function; each
     triangle goes to the sub-box of its centroid. Error O(1/res) at bin borders.
+    ``scale``: the cell's edge lengths in world units (areas then in world units).
     """
     g = np.linspace(0.0, 1.0, res)
     x, y, z = np.meshgrid(g, g, g, indexing="ij")
@@ -31,7 +32,10 @@ def reference_bin_areas(corners, level, bins=2, res=193):
     h = 1.0 / (res - 1)
     verts, faces, _, _ = marching_cubes(f, level, spacing=(h, h, h))
     tri = verts[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    world = tri * np.asarray(scale, float)
+    area = 0.5 * np.linalg.norm(
+        np.cross(world[:, 1] - world[:, 0], world[:, 2] - world[:, 0]), axis=1
+    )
     cen = tri.mean(axis=1)
     return np.bincount(bin_index(cen, bins), weights=area, minlength=bins**3)
 

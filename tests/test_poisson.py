@@ -2,6 +2,7 @@
 
 import math
 
+import _oracles as O
 import jax
 import numpy as np
 import pytest
@@ -215,6 +216,36 @@ def test_refine_matches_trilinear():
             t = off + 0.5 * P._OFF[k]
             want = P._trilinear(vals, np.broadcast_to(t, (5, 3)))
             np.testing.assert_allclose(kids[:, ch, k], want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [(1.0, 1.0, 1.0), (1.0, 2.5, 0.4)])
+def test_box_darts_are_uniform(scale):
+    """Gap-filling darts (face proposals on equal boxes, no table) are uniform in area.
+
+    27 sub-boxes of the Fig. 4 cell, stretched by ``scale``: chi-square of counts
+    per sub-box against marching-cubes areas. Negative control on the stretched
+    cell: the z chart's bound 3x too large (its points under-accepted) fails.
+    """
+    from isojax import _kernels as K
+
+    corners = np.asarray(isojax.examples.FIG4_CORNERS, float)
+    scale = np.asarray(scale)
+    ref = O.reference_bin_areas(corners, 0.0, bins=3, scale=scale)
+    idx = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    order = idx[:, 0] + 3 * (idx[:, 1] + 3 * idx[:, 2])  # the oracle's bin index
+    t = (idx[:, None, :] + P._OFF[None]) / 3.0
+    vals = np.stack([O.trilinear(corners, *t[:, k].T) for k in range(8)], axis=1)
+    fr = P._Fragments(idx * scale / 3.0, np.tile(scale / 3.0, (27, 1)), vals, None, 0)
+    seeds = K.seeds_from_key(jax.random.key(7))
+    _, pts, reg, _ = P._propose_boxes(fr, "continuous", seeds, 0, 300_000)
+    counts = np.bincount(order[reg], minlength=27)
+    assert counts.sum() > 20_000
+    local = (fr.org[reg] + pts) / scale
+    np.testing.assert_allclose(O.trilinear(corners, *local.T), 0.0, atol=1e-4)
+    assert O.chi_square_p(counts, ref) > P_MIN
+    if not np.all(scale == 1):
+        _, pts, reg, _ = P._propose_boxes(fr, "continuous", seeds, 0, 300_000, bounds=[1, 1, 3])
+        assert O.chi_square_p(np.bincount(order[reg], minlength=27), ref) < 1e-6
 
 
 def test_covered_boxes_are_covered():
