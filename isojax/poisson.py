@@ -192,6 +192,7 @@ class _Packing:
         self.points = np.zeros((0, 3))
         self.radii = np.zeros(0)
         self._trees = None
+        self._ext = None
 
     def _cls(self, radii):
         if self.nclass == 1:
@@ -277,7 +278,7 @@ class _Packing:
         if np.any(ok):
             self.points = np.concatenate([self.points, cand[ok]])
             self.radii = np.concatenate([self.radii, crad[ok]])
-            self._trees = None
+            self._trees = self._ext = None
         return int(np.count_nonzero(ok))
 
     def near(self, org: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -291,30 +292,21 @@ class _Packing:
         j = j.reshape(org.shape[0], k)
         return np.where(j < idx.size, idx[np.minimum(j, idx.size - 1)], -1)
 
-    def covered(self, org, size, rlo, nb) -> np.ndarray:
-        """Boxes that one of the samples ``nb`` (F, k) covers.
+    def covered(self, org, size, nb) -> np.ndarray:
+        """Boxes that one of the samples ``nb`` (F, k) covers (uniform radius).
 
         Box ``[org, org + size]`` is covered by sample ``q`` if its farthest corner
-        from ``q`` is within ``max(r_q, min r over the box)``: then every point of
-        the box conflicts with ``q``. Only the listed samples are tried (a box that
-        another sample would cover is kept: conservative, never wrong). Uniform
-        radii: the samples nearest to a box's centre are the ones to try, and
-        children inherit their parent's list.
+        from ``q`` is within ``r``: then every point of the box conflicts with
+        ``q``. Only the listed samples are tried (a box that another sample would
+        cover is kept: conservative, never wrong); the samples nearest to a box's
+        centre are the ones to try, and children inherit their parent's list.
         """
-        out = np.zeros(org.shape[0], bool)
+        if self._ext is None:  # index -1 -> a point at infinity
+            self._ext = np.concatenate([self.points, np.full((1, 3), np.inf)])
         half = 0.5 * size * (1 + 1e-7)
-        centre = org + 0.5 * size
-        for col in range(nb.shape[1]):
-            q = nb[:, col]
-            ok = q >= 0
-            if not ok.any():
-                continue
-            q = q[ok]
-            far = np.abs(self.points[q] - centre[ok]) + half[ok]
-            d2 = np.einsum("ij,ij->i", far, far)
-            lim = self.radii[q] if rlo is None else np.maximum(self.radii[q], rlo[ok])
-            out[np.flatnonzero(ok)[d2 <= lim * lim * (1 - _EPS)]] = True
-        return out
+        far = np.abs(self._ext[nb] - (org + 0.5 * size)[:, None, :]) + half[:, None, :]
+        d2 = np.einsum("fkj,fkj->fk", far, far)
+        return np.any(d2 <= self.r * self.r * (1 - _EPS), axis=1)
 
     def covered_all(self, org, size, rlo) -> np.ndarray:
         """Like :meth:`covered`, trying every sample within reach (the adaptive rule).
@@ -424,22 +416,25 @@ def _window(g, op):
     return a.reshape(-1, 8)  # [F, ez, ey, ex] -> child ex + 2 ey + 4 ez
 
 
-def _split(fr: _Fragments) -> _Fragments:
-    """The 8 children of every fragment that meet the surface (exact corner test)."""
+def _split(fr: _Fragments, covered=None) -> _Fragments:
+    """The 8 children of every fragment that meet the surface (exact corner test).
+
+    ``covered(org, size, nb) -> mask``, if given, drops covered children before
+    their corner values are gathered (children inherit their parent's ``nb``).
+    """
     g = _grid27(fr.vals)
     lo, hi = _window(g, np.minimum), _window(g, np.maximum)
     keep = np.flatnonzero(((lo <= 0) & (hi >= 0) & ~((lo == 0) & (hi == 0))).ravel())
     parent, child = keep >> 3, keep & 7
     half = 0.5 * fr.size[parent]
+    org = fr.org[parent] + half * _OFF[child]
+    nb = None if fr.nb is None else fr.nb[parent]
+    if covered is not None:
+        live = ~covered(org, half, nb)
+        parent, child, half, org = parent[live], child[live], half[live], org[live]
+        nb = None if nb is None else nb[live]
     rad = None if fr.rad is None else _children(_grid27(fr.rad), parent, child)
-    return _Fragments(
-        fr.org[parent] + half * _OFF[child],
-        half,
-        _children(g, parent, child),
-        rad,
-        fr.depth + 1,
-        None if fr.nb is None else fr.nb[parent],
-    )
+    return _Fragments(org, half, _children(g, parent, child), rad, fr.depth + 1, nb)
 
 
 def _trilinear(corners: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -842,17 +837,22 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
     diag = float(np.sqrt(np.sum(ssize[cells[0]] ** 2))) if cells.size else 0.0
     depth0 = max(0, math.ceil(math.log2(max(diag / r_w, 1.0))))
 
-    def prune(fr, fresh):
-        """Drop the fragments one disk covers (``fresh``: look up their samples anew)."""
+    def prune(fr):
+        """Drop the fragments one disk covers (uniform: look up their samples anew)."""
         if field is not None:
             return fr.take(~pack.covered_all(fr.org, fr.size, fr.rlo()))
-        if fresh or fr.nb is None:
-            fr = dataclasses.replace(fr, nb=pack.near(fr.org, fr.size))
-        return fr.take(~pack.covered(fr.org, fr.size, fr.rlo(), fr.nb))
+        fr = dataclasses.replace(fr, nb=pack.near(fr.org, fr.size))
+        return fr.take(~pack.covered(fr.org, fr.size, fr.nb))
 
-    fr = prune(fr, True)
+    def split(fr):
+        """Children that meet the surface and are not covered."""
+        if field is not None:
+            return prune(_split(fr))
+        return _split(fr, pack.covered)
+
+    fr = prune(fr)
     while fr.n and fr.depth < depth0:
-        fr = prune(_split(fr), False)
+        fr = split(fr)
     history = [fr.n]
     iterations = 0
     max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
@@ -873,11 +873,11 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
         start += lanes
         world = fr.org[frag] + pts.astype(np.float64)
         add(world, radii_of(pts.astype(np.float64), frag, fr.org, fr.size, fr.rad))
-        fr = prune(fr, True)
+        fr = prune(fr)
         if not fr.n:
             history.append(0)
             break
-        fr = prune(_split(fr), False)
+        fr = split(fr)
         history.append(fr.n)
     n = pack.points.shape[0]
     info = PoissonDiskInfo(

@@ -257,7 +257,7 @@ def test_covered_boxes_are_covered():
     org = rng.random((3000, 3))
     size = rng.random((3000, 3)) * 0.06
     nb = pack.near(org, size)
-    cov = pack.covered(org, size, None, nb)
+    cov = pack.covered(org, size, nb)
     assert cov.any() and not cov.all()
     tree = cKDTree(pack.points)
     for i in np.flatnonzero(cov)[:300]:
