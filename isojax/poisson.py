@@ -74,7 +74,7 @@ _DARTS_PER_FRAGMENT = 2.0  # gap-filling proposals per fragment and iteration
 _MAX_DEPTH = 34  # fragment edge >= voxel * 2**-34: float64 still resolves it 2**18 times
 _BYTES_PER_POINT = 4096  # host memory per expected point (points, trees, fragments)
 _EPS = 1e-9  # relative margin: conflicts at d < r (1 + eps/2); cover tests d <= r (1 - eps)
-_NEIGHBOURS = 4  # samples tried per fragment by the one-disk covering test
+_NEIGHBOURS = 2  # samples tried per fragment by the one-disk covering test
 _LANES = 1 << 15  # proposals per kernel launch
 
 
