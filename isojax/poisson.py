@@ -10,10 +10,14 @@ Random sequential dart throwing until nothing more fits, on the exact surface:
    interpolated corner values). A fragment is dropped when it does not meet the
    surface (exact corner test: a trilinear box holds a root iff its corner values
    straddle the level) or when one disk covers it (its farthest corner is within
-   the disk's radius). The rest get darts in proportion to their proposal mass,
-   one proposal per pick, then every fragment is split into 8 and tested again,
-   until none is left or a fragment is as small as float64 can still place
-   points in (reported in ``info.remaining``, never hidden).
+   the disk's radius). The rest get darts, one proposal per pick: the fragments
+   of one iteration all have the same size, so a uniform fragment, a chart
+   chosen in proportion to its face area and a uniform point on that face make
+   an exact proposal without any region table (:func:`isojax._kernels.box_rows`).
+   Then every fragment is split into 8 and tested again, until none is left, a
+   fragment is as small as float64 can still place points in, or the fragments
+   would exhaust memory (the rest is reported in ``info.remaining``, never
+   hidden).
 
 **Exactness.** Every dart is a uniform surface point restricted to a superset
 of the still-uncovered area, and a dart is accepted iff it conflicts with no
@@ -59,10 +63,9 @@ from .sampling import (
     _check_key,
     _check_options,
     _check_surface,
-    build_table,
     region_table,
 )
-from .surface import EmptySurfaceError, Isosurface
+from .surface import Isosurface
 
 __all__ = ["poisson_disk", "coverage", "curvature_radius", "PoissonDisk", "PoissonDiskInfo"]
 
@@ -264,7 +267,7 @@ class _Packing:
             if self.lam == 1.0:
                 # uniform: the nearest existing sample decides
                 tree = self.trees()[0][1]
-                _, j = tree.query(cand, k=1, distance_upper_bound=self.r * (1 + _EPS))
+                _, j = tree.query(cand, k=1, distance_upper_bound=self.r * (1 + _EPS), workers=-1)
                 near = j < self.points.shape[0]
                 d2 = np.sum((cand[near] - self.points[j[near]]) ** 2, axis=1)
                 keep[np.flatnonzero(near)[d2 < self.r * self.r * (1 + _EPS)]] = False
@@ -288,7 +291,7 @@ class _Packing:
             return np.full((org.shape[0], 1), -1, np.int64)
         hd = 0.5 * float(np.sqrt(np.sum(size * size, axis=1)).max()) if org.shape[0] else 0.0
         k = min(_NEIGHBOURS, idx.size)
-        _, j = tree.query(org + 0.5 * size, k=k, distance_upper_bound=self.r + hd)
+        _, j = tree.query(org + 0.5 * size, k=k, distance_upper_bound=self.r + hd, workers=-1)
         j = j.reshape(org.shape[0], k)
         return np.where(j < idx.size, idx[np.minimum(j, idx.size - 1)], -1)
 
@@ -534,20 +537,6 @@ def _propose_boxes(fr: _Fragments, weights: str, seeds, start: int, total: float
     return counts, np.concatenate(pts_l), np.concatenate(reg_l), nl * _LANES
 
 
-def _fragment_table(fr: _Fragments, weights: str, regions: str, tiles: int):
-    # local frames: origin 0, so float32 keeps full relative precision at any depth
-    return build_table(
-        fr.vals.astype(np.float32),
-        np.zeros((fr.n, 3), np.float32),
-        fr.size.astype(np.float32),
-        0.0,
-        weights=weights,
-        regions=regions,
-        tiles=tiles,
-        coarse=True,
-    )
-
-
 # ----------------------------------------------------------------------------- radius fields
 
 
@@ -691,7 +680,7 @@ def _ram_bytes() -> int:
         return 1 << 40
 
 
-def _area_estimate(table, seeds, counts) -> tuple[float, list]:
+def _area_estimate(table, seeds, counts):
     """Area from a pilot batch of the voxel table (its darts are kept, in order)."""
     c, pts, reg, lanes = _propose(table, seeds, 0, 1)
     counts += c
@@ -755,6 +744,12 @@ def poisson_disk(
     key = _check_key(key)
     _check_surface(surf)
     tiles = _check_options(weights, regions, DEFAULT_TILES)
+    sizes = K.to_numpy(surf.size)[K.to_numpy(surf.valid)]
+    if sizes.size and np.any(sizes != sizes[0]):
+        raise ValueError(
+            "poisson_disk needs cells of one size (a table from isojax.isosurface of a Volume); "
+            "this table's cells differ in size"
+        )
     if (radius is None) == (count is None):
         raise TypeError("give exactly one of radius=... or count=...")
     lam = _check_lam(lam) if adaptive is not None and adaptive is not False else 1.0
@@ -858,17 +853,7 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
     max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
     while fr.n and fr.depth < _MAX_DEPTH and fr.n <= max_fragments:
         iterations += 1
-        if np.all(fr.size == fr.size[0]):
-            c, pts, frag, lanes = _propose_boxes(
-                fr, weights, seeds, start, _DARTS_PER_FRAGMENT * fr.n
-            )
-        else:  # boxes of several sizes (a hand-made table): region tables
-            try:
-                ftab = _fragment_table(fr, weights, regions, tiles)
-            except EmptySurfaceError:
-                break
-            c, pts, reg, lanes = _propose(ftab, seeds, start, _DARTS_PER_FRAGMENT * fr.n)
-            frag = ftab.cell[reg]
+        c, pts, frag, lanes = _propose_boxes(fr, weights, seeds, start, _DARTS_PER_FRAGMENT * fr.n)
         counts += c
         start += lanes
         world = fr.org[frag] + pts.astype(np.float64)
@@ -966,7 +951,7 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
     x = np.concatenate(pts_l)[:n]
     reg = np.concatenate(reg_l)[:n]
     tree = cKDTree(pd.points)
-    d, j = tree.query(x, k=1)
+    d, j = tree.query(x, k=1, workers=-1)
     if pd.field is None:
         rx = np.full(n, pd.radius * pd.scale)
         ratio = d / rx
@@ -979,7 +964,7 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         # nearest few samples of each radius class (an upper bound of the ratio)
         ratio = d / np.maximum(rx, pd.radii[j])
         k = min(16, len(pd))
-        dk, jk = tree.query(x, k=k)
+        dk, jk = tree.query(x, k=k, workers=-1)
         dk, jk = dk.reshape(n, k), jk.reshape(n, k)
         ratio = np.minimum(ratio, np.min(dk / np.maximum(rx[:, None], pd.radii[jk]), axis=1))
         # large disks farther than the k nearest samples

@@ -155,13 +155,11 @@ def region_table(
 
 
 def build_table(
-    corners, origin, size, level, valid=None, *, weights, regions, tiles, coarse=False
+    corners, origin, size, level, valid=None, *, weights, regions, tiles
 ) -> RegionTable:
     """Region table of any list of trilinear boxes (numpy arrays, as in an Isosurface).
 
-    Used for voxels and for Poisson-disk fragments alike. ``valid=None``: all rows.
-    ``coarse=True`` pads chunks and slots to a few sizes only (powers of 4), so that
-    tables of changing size (gap-filling fragments) reuse compiled kernels.
+    ``valid=None``: all rows.
     Raises :class:`EmptySurfaceError` if no region has positive mass.
     """
     m = corners.shape[0]
@@ -169,8 +167,6 @@ def build_table(
         valid = np.ones(m, bool)
     per_cell = 3 * (tiles * tiles if regions == "tiles" else 1)
     chunk = min(_CHUNK_CELLS, 1 << max(0, math.ceil(math.log2(max(m, 1)))))
-    if coarse:
-        chunk = _CHUNK_CELLS if m > _CHUNK_CELLS // 4 else _CHUNK_CELLS // 8
 
     def take(x, fill, i0, i1):
         out = np.full((chunk,) + x.shape[1:], fill, np.float32 if x.dtype != bool else bool)
@@ -205,8 +201,6 @@ def build_table(
     if weight.size == 0:
         raise EmptySurfaceError("no proposal region of the isosurface has positive area")
     log2 = max(1, math.ceil(math.log2(weight.size)))
-    if coarse:
-        log2 = max(12, 2 * math.ceil(log2 / 2))
     prob, alias = alias_table(weight, log2)
     # pad to the slot count: tables of similar size share one compiled kernel
     cols = np.zeros((K.ROW, 1 << log2), np.float32)

@@ -1,5 +1,6 @@
 """Maximal Poisson-disk sampling: spacing, maximality, exactness of the batched dart thrower."""
 
+import dataclasses
 import math
 
 import _oracles as O
@@ -372,6 +373,11 @@ def test_bad_arguments(sphere_surf):
         isojax.poisson_disk(0, sphere_surf, radius=0.1)
     with pytest.raises(TypeError, match="PoissonDisk"):
         isojax.coverage(k, np.zeros((3, 3)), sphere_surf)
+    size = np.asarray(sphere_surf.size).copy()
+    size[0] *= 2
+    odd = dataclasses.replace(sphere_surf, size=jax.numpy.asarray(size))
+    with pytest.raises(ValueError, match="one size"):
+        isojax.poisson_disk(k, odd, radius=0.1)
 
 
 def test_radius_too_small_refused_up_front(sphere_surf):
