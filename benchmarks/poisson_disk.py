@@ -203,8 +203,11 @@ def bench_pymeshlab(pymeshlab, mesh, r_w, repeat, tester, t_mc):
         return ms.current_mesh().vertex_matrix().copy()
 
     t_best, pts = best_of(run, repeat)
-    row = {"method": "pymeshlab"}
-    row.update(tester.measure(pts))
+    return peer_row("pymeshlab", pts, t_best, t_mc, tester)
+
+
+def peer_row(name, pts, t_best, t_mc, tester):
+    row = {"method": name, **tester.measure(pts)}
     row.update(
         {
             "best_s": t_best,
@@ -228,17 +231,7 @@ def bench_open3d(o3d, mesh, count, repeat, tester, t_mc):
         return np.asarray(pcd.points).copy()
 
     t_best, pts = best_of(run, repeat)
-    row = {"method": "open3d"}
-    row.update(tester.measure(pts))
-    row.update(
-        {
-            "best_s": t_best,
-            "points_per_s": len(pts) / t_best,
-            "with_mc_s": t_best + t_mc,
-            "points_per_s_with_mc": len(pts) / (t_best + t_mc),
-        }
-    )
-    return row
+    return peer_row("open3d", pts, t_best, t_mc, tester)
 
 
 # --------------------------------------------------------------------------- one input

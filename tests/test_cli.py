@@ -32,24 +32,17 @@ def read_ply_props(path):
             lines.append(line)
             if line == "end_header":
                 break
-        props = [ln.split()[2] for ln in lines if ln.startswith("property float")]
-        return np.fromfile(f, dtype=[(p, "<f4") for p in props])
-
-
-def read_ply(path):
-    with open(path, "rb") as f:
-        lines = []
-        while True:
-            line = f.readline().decode("ascii").strip()
-            lines.append(line)
-            if line == "end_header":
-                break
+        assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
         n = int(next(ln.split()[2] for ln in lines if ln.startswith("element vertex")))
         props = [ln.split()[2] for ln in lines if ln.startswith("property float")]
         rec = np.fromfile(f, dtype=[(p, "<f4") for p in props])
-    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
-    assert props == ["x", "y", "z", "nx", "ny", "nz"]
     assert rec.shape == (n,)
+    return rec
+
+
+def read_ply(path):
+    rec = read_ply_props(path)
+    assert rec.dtype.names == ("x", "y", "z", "nx", "ny", "nz")
     pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
     nrm = np.stack([rec["nx"], rec["ny"], rec["nz"]], axis=1)
     return pts, nrm
