@@ -1,6 +1,6 @@
 """isojax: unbiased sampling, integration and meshing of trilinear isosurfaces in JAX."""
 
-from . import examples
+from . import analysis, examples
 from ._allocator import keep_freed_memory
 from .integrate import Estimate, integrate
 from .io import load, load_raw
@@ -19,6 +19,7 @@ from .volume import Volume
 __version__ = "0.1.0"
 
 __all__ = [
+    "analysis",
     "Coverage",
     "Estimate",
     "EmptySurfaceError",
