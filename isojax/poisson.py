@@ -847,7 +847,8 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
 
     fr = prune(fr)
     while fr.n and fr.depth < depth0:
-        fr = split(fr)
+        # fresh nearest samples per level: a voxel's are poor ones for its far sub-boxes
+        fr = prune(split(fr))
     history = [fr.n]
     iterations = 0
     max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
