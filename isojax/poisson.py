@@ -57,6 +57,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _kernels as K
+from ._split import split_uniform
 from .sampling import (
     DEFAULT_REGIONS,
     DEFAULT_TILES,
@@ -295,6 +296,13 @@ class _Packing:
         j = j.reshape(org.shape[0], k)
         return np.where(j < idx.size, idx[np.minimum(j, idx.size - 1)], -1)
 
+    @property
+    def ext(self) -> np.ndarray:
+        """The samples and, as the last row (index -1), a point at infinity."""
+        if self._ext is None:
+            self._ext = np.concatenate([self.points, np.full((1, 3), np.inf)])
+        return self._ext
+
     def covered(self, org, size, nb) -> np.ndarray:
         """Boxes that one of the samples ``nb`` (F, k) covers (uniform radius).
 
@@ -304,10 +312,8 @@ class _Packing:
         cover is kept: conservative, never wrong); the samples nearest to a box's
         centre are the ones to try, and children inherit their parent's list.
         """
-        if self._ext is None:  # index -1 -> a point at infinity
-            self._ext = np.concatenate([self.points, np.full((1, 3), np.inf)])
         half = 0.5 * size * (1 + 1e-7)
-        far = np.abs(self._ext[nb] - (org + 0.5 * size)[:, None, :]) + half[:, None, :]
+        far = np.abs(self.ext[nb] - (org + 0.5 * size)[:, None, :]) + half[:, None, :]
         d2 = np.einsum("fkj,fkj->fk", far, far)
         return np.any(d2 <= self.r * self.r * (1 - _EPS), axis=1)
 
@@ -843,7 +849,9 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
         """Children that meet the surface and are not covered."""
         if field is not None:
             return prune(_split(fr))
-        return _split(fr, pack.covered)
+        lim = r_w * r_w * (1 - _EPS)
+        vals, org, size, nb, _ = split_uniform(fr.vals, fr.org, fr.size, fr.nb, pack.ext, lim)
+        return _Fragments(org, size, vals, None, fr.depth + 1, nb)
 
     fr = prune(fr)
     while fr.n and fr.depth < depth0:

@@ -249,6 +249,25 @@ def test_box_darts_are_uniform(scale):
         assert O.chi_square_p(np.bincount(order[reg], minlength=27), ref) < 1e-6
 
 
+def test_compiled_split_equals_numpy():
+    """The numba split (uniform gap filling) gives exactly the numpy split's fragments."""
+    from isojax._split import split_uniform
+
+    rng = np.random.default_rng(4)
+    r = 0.1
+    pack = P._Packing(r, 1.0)
+    pack.add(rng.random((300, 3)), np.full(300, r))
+    org = rng.random((2000, 3))
+    size = np.full((2000, 3), 0.05)
+    vals = rng.normal(size=(2000, 8)) - 0.3
+    fr = P._Fragments(org, size, vals, None, 3, pack.near(org, size))
+    want = P._split(fr, pack.covered)
+    got = split_uniform(fr.vals, fr.org, fr.size, fr.nb, pack.ext, r * r * (1 - P._EPS))
+    assert want.n > 100 and want.n < 8 * fr.n
+    for a, b in zip((want.vals, want.org, want.size, want.nb), got[:4], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_covered_boxes_are_covered():
     """Every point of a box declared covered is within r of the covering sample."""
     rng = np.random.default_rng(1)
