@@ -40,6 +40,10 @@ over a fragment is exact (a corner value), which the covering test needs.
 Coordinates. The JAX proposal kernel runs in each fragment's local frame (its
 origin at 0) in float32, and the host adds the origin in float64, so fragments
 can shrink far below float32's resolution of world coordinates.
+
+Host stages: conflicts and covering queries use k-d trees (scipy); uniform
+gap filling splits fragments in one compiled loop (:mod:`isojax._split`,
+numba), bit-identical to the numpy :func:`_split` that adaptive sampling uses.
 """
 
 from __future__ import annotations
@@ -429,7 +433,8 @@ def _split(fr: _Fragments, covered=None) -> _Fragments:
     """The 8 children of every fragment that meet the surface (exact corner test).
 
     ``covered(org, size, nb) -> mask``, if given, drops covered children before
-    their corner values are gathered (children inherit their parent's ``nb``).
+    their corner values are gathered (children inherit their parent's ``nb``):
+    the reference for the compiled :func:`isojax._split.split_uniform`.
     """
     g = _grid27(fr.vals)
     lo, hi = _window(g, np.minimum), _window(g, np.maximum)
