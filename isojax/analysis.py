@@ -131,7 +131,8 @@ def dda_spectrum(
         unless ``radius`` is given; used for the mean spacing ``sqrt(A / n)``)
     radius : neighbourhood radius (default 5 mean spacings)
     window : ``"gaussian"`` (weights ``exp(-d^2 / (2 (radius/3)^2))``, which keeps
-        the truncation from ringing) or None
+        the truncation from ringing; its own transform adds a narrow peak at
+        ``f = 0``, so read spectra from about ``f r̄ > 0.3``) or None
     freq_max, size : the grid is ``size x size`` frequencies in
         ``[-freq_max, freq_max]`` mean-spacing units
     """

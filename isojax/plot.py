@@ -76,13 +76,18 @@ def spectrum(spec, *, bins: int = 24, title=None):
     fig = _figure((10, 3.2))
     a0, a1, a2 = fig.subplots(1, 3)
     ext = float(np.abs(spec.freq).max() * spec.spacing)
-    im = a0.imshow(spec.power.T, origin="lower", extent=(-ext, ext, -ext, ext), cmap="gray", vmin=0)
+    # the window's own transform puts a narrow peak at f = 0: keep it off the scale
+    top = float(np.quantile(spec.power, 0.99))
+    im = a0.imshow(
+        spec.power.T, origin="lower", extent=(-ext, ext, -ext, ext), cmap="gray", vmin=0, vmax=top
+    )
     fig.colorbar(im, ax=a0, shrink=0.8)
     a0.set_xlabel("f r̄")
     a0.set_ylabel("f r̄")
     a0.set_title("power")
     a1.plot(f, mean, "k-")
     a1.axhline(1.0, color="0.6", lw=0.8)
+    a1.set_ylim(0.0, max(2.0, 1.1 * float(np.nanmax(mean[f > 0.25]))))
     a1.set_xlabel("f r̄")
     a1.set_title("radial mean")
     a2.plot(f, aniso, "k-")

@@ -1,0 +1,46 @@
+"""Render the README's pictures offscreen: python docs/make_images.py (needs ../shared/data)."""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import isojax
+from isojax import analysis, plot
+
+OUT = Path(__file__).parent / "images"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def main():
+    OUT.mkdir(exist_ok=True)
+    vol = isojax.load(DATA / "bunny_ct_half.nrrd")
+    surf = isojax.isosurface(vol, 1000.0)
+    pd, info = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
+    shown = pd.points * np.array([1.0, 1.0, -1.0])  # the scan's z points down
+    fig = plot.samples(
+        shown,
+        shown[:, 2],
+        size=0.6,
+        cmap="copper",
+        title=f"{len(pd):,} Poisson-disk samples, r = 0.012",
+    )
+    ax = fig.axes[0]
+    ax.view_init(elev=10, azim=-75)
+    ax.set_axis_off()
+    fig.delaxes(fig.axes[1])
+    fig.savefig(OUT / "bunny_mps.png", dpi=110, bbox_inches="tight")
+    spec = analysis.dda_spectrum(
+        pd.points,
+        None,
+        area=float(isojax.integrate(jax.random.key(1), surf, 1 << 20).value),
+        size=40,
+    )
+    plot.spectrum(spec, title="DDA spectrum of the bunny's Poisson-disk set").savefig(
+        OUT / "bunny_spectrum.png", dpi=80
+    )
+    return len(pd), info.maximal
+
+
+if __name__ == "__main__":
+    main()
