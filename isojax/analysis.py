@@ -14,6 +14,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .examples import _check_positive
+
 __all__ = [
     "neighbourhood_sizes",
     "pair_correlation",
@@ -35,13 +37,6 @@ def _points(points, what="points") -> np.ndarray:
     return p
 
 
-def _positive(x, what) -> float:
-    x = float(x)
-    if not (math.isfinite(x) and x > 0):
-        raise ValueError(f"{what} must be a positive finite number, got {x}")
-    return x
-
-
 def neighbourhood_sizes(points, radius: float) -> np.ndarray:
     """Number of *other* points within ``radius`` of each point, (n,) int.
 
@@ -50,7 +45,7 @@ def neighbourhood_sizes(points, radius: float) -> np.ndarray:
     surface's boundary, the same everywhere.
     """
     p = _points(points)
-    r = _positive(radius, "radius")
+    r = _check_positive("radius", radius)
     tree = cKDTree(p)
     return tree.query_ball_point(p, r, return_length=True, workers=-1).astype(np.int64) - 1
 
@@ -65,8 +60,8 @@ def pair_correlation(points, area: float, r_max: float, bins: int = 50):
     Returns the bin edges (bins + 1,) and ``g`` (bins,).
     """
     p = _points(points)
-    area = _positive(area, "area")
-    r_max = _positive(r_max, "r_max")
+    area = _check_positive("area", area)
+    r_max = _check_positive("r_max", r_max)
     pairs = cKDTree(p).query_pairs(r_max, output_type="ndarray")
     d = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
     edges = np.linspace(0.0, r_max, int(bins) + 1)
@@ -140,8 +135,8 @@ def dda_spectrum(
     n = p.shape[0]
     if area is None and radius is None:
         raise ValueError("give the surface area (area=...) or a neighbourhood radius")
-    spacing = math.sqrt(_positive(area, "area") / n) if area is not None else radius / 5.0
-    radius = 5.0 * spacing if radius is None else _positive(radius, "radius")
+    spacing = math.sqrt(_check_positive("area", area) / n) if area is not None else radius / 5.0
+    radius = 5.0 * spacing if radius is None else _check_positive("radius", radius)
     if window not in ("gaussian", None):
         raise ValueError(f"window must be 'gaussian' or None, got {window!r}")
     nrm = estimate_normals(p) if normals is None else np.asarray(normals, np.float64)

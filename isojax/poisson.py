@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -68,6 +67,7 @@ from .sampling import (
     _check_key,
     _check_options,
     _check_surface,
+    ram_bytes,
     region_table,
 )
 from .surface import Isosurface
@@ -662,15 +662,15 @@ def curvature_radius(
 # ----------------------------------------------------------------------------- public API
 
 
-def _check_radius(radius, what="radius") -> float:
+def _check_radius(radius) -> float:
     if isinstance(radius, bool):
-        raise TypeError(f"{what} must be a positive number, got {radius!r}")
+        raise TypeError(f"radius must be a positive number, got {radius!r}")
     try:
         r = float(radius)
     except (TypeError, ValueError) as e:
-        raise TypeError(f"{what} must be a positive number, got {radius!r}") from e
+        raise TypeError(f"radius must be a positive number, got {radius!r}") from e
     if not (math.isfinite(r) and r > 0):
-        raise ValueError(f"{what} must be a positive finite number (normalised unit), got {r}")
+        raise ValueError(f"radius must be a positive finite number (normalised unit), got {r}")
     return r
 
 
@@ -682,13 +682,6 @@ def _check_lam(lam) -> float:
     if not (math.isfinite(lam) and lam >= 1):
         raise ValueError(f"lam must be a finite number >= 1 (radii lie in [r, lam r]), got {lam}")
     return lam
-
-
-def _ram_bytes() -> int:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 1 << 40
 
 
 def _area_estimate(table, seeds, counts):
@@ -788,7 +781,7 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
     area, pilot = _area_estimate(table, seeds, counts)
     # in the flat limit the adaptive count is at most the uniform one
     expect = RSA_DENSITY * area / (r_w * r_w)
-    if expect * _BYTES_PER_POINT > 0.5 * _ram_bytes():
+    if expect * _BYTES_PER_POINT > 0.5 * ram_bytes():
         raise ValueError(
             f"radius={r:g} would give about {expect:.3g} points on this surface (area "
             f"{area / surf.scale**2:.3g} in normalised units), needing about "

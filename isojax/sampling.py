@@ -232,6 +232,14 @@ def _check_key(key) -> jax.Array:
     raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
 
 
+def ram_bytes() -> int:
+    """Physical memory of this machine (1 TiB if the OS will not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 40
+
+
 def _check_n(n, what="n") -> int:
     if isinstance(n, bool) or not isinstance(n, int | np.integer):
         raise TypeError(f"{what} must be a positive integer, got {n!r}")
@@ -239,10 +247,7 @@ def _check_n(n, what="n") -> int:
     if n <= 0:
         raise ValueError(f"{what} must be a positive integer, got {n}")
     need = n * 3 * 4 * 2
-    try:
-        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        ram = 1 << 40
+    ram = ram_bytes()
     if need > 0.5 * ram:
         raise ValueError(
             f"{what}={n} points need about {need / 2**30:.1f} GiB, more than half of this "
