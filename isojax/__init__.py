@@ -2,6 +2,7 @@
 
 from . import analysis, examples
 from ._allocator import keep_freed_memory
+from .delaunay import close_surface, inside_of, restricted_delaunay
 from .integrate import Estimate, integrate
 from .io import load, load_raw
 from .poisson import (
@@ -20,6 +21,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "analysis",
+    "close_surface",
     "Coverage",
     "Estimate",
     "EmptySurfaceError",
@@ -32,6 +34,7 @@ __all__ = [
     "coverage",
     "curvature_radius",
     "examples",
+    "inside_of",
     "integrate",
     "isosurface",
     "keep_freed_memory",
@@ -39,6 +42,7 @@ __all__ = [
     "load_raw",
     "poisson_disk",
     "region_table",
+    "restricted_delaunay",
     "sample",
     "sample_with_normals",
 ]

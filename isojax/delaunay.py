@@ -1,0 +1,305 @@
+"""Restricted Delaunay triangulation of Poisson-disk samples on the isosurface.
+
+A triangle ``(a, b, c)`` of samples is *restricted Delaunay* iff its dual Voronoi
+edge (the points nearer to ``a, b, c`` than to any other sample) meets the
+surface. :func:`restricted_delaunay` finds these triangles without a global
+tetrahedralisation (DESIGN §4), so coplanar samples (planes) and nearly
+cospherical ones (spheres) need no special care:
+
+1. For a maximal sampling every surface point ``x`` has its nearest sample
+   within ``r``. A restricted facet's crossing ``x`` is equidistant from its
+   three vertices and nearer to them than to any other sample, so its
+   circumradius is ``<= r`` and every other sample that could be nearer to ``x``
+   lies within ``2 r`` of each vertex. Candidates are therefore triples of
+   samples within ``2 r`` of each other, and only those neighbours matter.
+2. On the line ``C + t n`` through the circumcentre ``C`` along the triangle's
+   normal, each neighbour ``q`` is farther than the vertices on a half-line
+   (``|x - q|^2 - |x - a|^2`` is linear in ``t``), so the dual Voronoi edge near
+   the triangle is an interval, cut to ``|t| <= sqrt(r^2 - R^2)``.
+3. The facet is kept iff the trilinear surface crosses that interval, found
+   exactly: along a segment the interpolant is a cubic in each voxel.
+
+Because the crossing is within ``r`` of the vertices and samples are ``>= r``
+apart, every kept triangle has circumradius ``R <= r`` and edges ``>= r``: its
+angles lie in ``[30°, 120°]`` and its edges in ``[r, 2r]`` (DESIGN §4). Each
+facet is oriented so that its normal points out of the ``inside`` region at its
+crossing. Thin features (thinner than about ``r``) give non-manifold edges; they
+are counted in ``mesh.metadata``, not hidden.
+
+Adaptive samplings use a per-sample reach ``rho_a``: the largest radius among
+the samples within ``2 r_a``. Where the radius field changes faster than that,
+facets can be missed, which shows up as boundary edges.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from . import _kernels as K
+from ._rdt import facets as _facets
+from .poisson import PoissonDisk
+from .sampling import _check_surface, ram_bytes
+from .surface import Isosurface
+from .volume import Volume
+
+__all__ = ["restricted_delaunay", "close_surface", "inside_of"]
+
+_CAP = 12  # facets per sample written before a retry with more room
+_CHUNK = 1 << 17  # samples per kernel call (bounds the output buffers)
+_TIE = 1e-10  # relative tolerance that declares four samples cocircular
+_REACH = 1.0 + 1e-6  # margin on r: the covering test leaves distances <= r (1 - 1e-9)
+_ON_SURFACE = 1e-3  # |F - c| allowed for a sample, relative to its cell's value range
+_INSIDE = ("below", "above")
+
+
+def _sign(inside: str) -> float:
+    if inside not in _INSIDE:
+        raise ValueError(
+            f"inside must be 'below' (F < level is inside, e.g. signed distances) or "
+            f"'above' (F > level is inside, e.g. bone in CT), got {inside!r}"
+        )
+    return 1.0 if inside == "below" else -1.0
+
+
+class _Cells:
+    """Lookup from integer voxel index to the corner values of a boundary cell."""
+
+    def __init__(self, surf: Isosurface):
+        valid = K.to_numpy(surf.valid).astype(bool)
+        org = K.to_numpy(surf.origin)[valid].astype(np.float64)
+        size = K.to_numpy(surf.size)[valid].astype(np.float64)
+        if not np.all(size == size[0]):
+            raise ValueError("restricted_delaunay needs cells of one size (one volume's voxels)")
+        self.h = size[0].copy()
+        self.org0 = org.min(axis=0)
+        ijk = np.rint((org - self.org0) / self.h).astype(np.int64)
+        self.dims = ijk.max(axis=0) + 1
+        keys = ijk[:, 0] + self.dims[0] * (ijk[:, 1] + self.dims[1] * ijk[:, 2])
+        order = np.argsort(keys)
+        self.keys = keys[order]
+        corners = K.to_numpy(surf.corners)[valid][order].astype(np.float64)
+        self.level = float(K.to_numpy(surf.level))
+        self.vals = corners - self.level
+        self.hi = self.org0 + self.dims * self.h
+
+    def residual(self, pts: np.ndarray) -> np.ndarray:
+        """``|F(p) - c|`` relative to the cell's value range; inf outside boundary cells."""
+        g = (pts - self.org0) / self.h
+        ijk = np.clip(np.floor(g).astype(np.int64), 0, self.dims - 1)
+        keys = ijk[:, 0] + self.dims[0] * (ijk[:, 1] + self.dims[1] * ijk[:, 2])
+        at = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)
+        found = self.keys[at] == keys
+        t = np.clip(g - ijk, 0.0, 1.0)
+        f = self.vals[at]
+        x, y, z = t[:, 0], t[:, 1], t[:, 2]
+        fx = [f[:, i] * (1 - x) + f[:, i + 1] * x for i in (0, 2, 4, 6)]
+        fy = [fx[0] * (1 - y) + fx[1] * y, fx[2] * (1 - y) + fx[3] * y]
+        val = fy[0] * (1 - z) + fy[1] * z
+        spread = np.ptp(f, axis=1)
+        return np.where(found, np.abs(val) / np.maximum(spread, 1e-300), np.inf)
+
+
+def _neighbours(pts: np.ndarray, reach: np.ndarray, uniform: bool):
+    """CSR lists of the samples within ``2 reach[a]`` of each sample ``a``."""
+    n = pts.shape[0]
+    tree = cKDTree(pts)
+    if uniform:
+        pairs = tree.query_pairs(2.0 * float(reach[0]), output_type="ndarray")
+        src = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        order = np.argsort(src, kind="stable")
+        counts = np.bincount(src, minlength=n)
+        nbr = dst[order]
+    else:
+        lists = tree.query_ball_point(pts, 2.0 * reach, workers=-1)
+        counts = np.fromiter((len(x) - 1 for x in lists), np.int64, n)
+        nbr = np.fromiter((j for i, x in enumerate(lists) for j in x if j != i), np.int64)
+    ptr = np.zeros(n + 1, np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    return ptr, nbr.astype(np.int64)
+
+
+def _reach(pd: PoissonDisk) -> tuple[np.ndarray, bool]:
+    """Per-sample bound on the distance from a surface point to its nearest sample."""
+    radii = np.asarray(pd.radii, np.float64)
+    if not pd.adaptive and np.all(radii == radii[0]):
+        return np.full(radii.shape, radii[0] * _REACH), True
+    tree = cKDTree(pd.points)
+    lists = tree.query_ball_point(pd.points, 2.0 * radii, workers=-1)
+    rho = np.fromiter((radii[x].max() for x in lists), np.float64, radii.size)
+    return rho * _REACH, False
+
+
+def restricted_delaunay(
+    pd: PoissonDisk, surf: Isosurface, *, inside: str = "below"
+) -> trimesh.Trimesh:
+    """Mesh Poisson-disk samples by the restricted Delaunay triangulation.
+
+    Parameters
+    ----------
+    pd : PoissonDisk
+        Samples of ``surf`` from :func:`isojax.poisson_disk` (maximal, so every
+        surface point is within ``r`` of a sample).
+    surf : Isosurface
+        The surface the samples lie on; its trilinear interpolant decides which
+        dual Voronoi edges cross it.
+    inside : {"below", "above"}
+        Which side is inside: ``"below"`` (``F < level``, signed distances) or
+        ``"above"`` (``F > level``, e.g. bone in CT). Faces are oriented with
+        outward normals. :func:`inside_of` guesses it from a volume's border.
+
+    Returns
+    -------
+    trimesh.Trimesh
+        Vertices are ``pd.points`` in the same order (world units), faces the
+        restricted Delaunay triangles. ``mesh.metadata`` holds ``samples``,
+        ``faces``, ``boundary_edges`` (of which ``box_boundary_edges`` lie where
+        the surface leaves the volume's box: not defects), ``non_manifold_edges``,
+        ``isolated_vertices``, ``euler`` (V - E + F over used vertices),
+        ``crossings`` ((F, 3) where each face's Voronoi edge meets the surface),
+        ``radius`` (normalised) and ``seconds``.
+
+    >>> import jax, isojax
+    >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
+    >>> pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.1)
+    >>> mesh = isojax.restricted_delaunay(pd, surf)
+    >>> mesh.metadata["euler"], mesh.metadata["boundary_edges"]
+    (2, 0)
+    """
+    t0 = time.perf_counter()
+    if not isinstance(pd, PoissonDisk):
+        raise TypeError(f"expected a PoissonDisk from isojax.poisson_disk, got {type(pd).__name__}")
+    _check_surface(surf)
+    sign = _sign(inside)
+    pts = np.asarray(pd.points, np.float64)
+    n = pts.shape[0]
+    if n < 3:
+        raise ValueError(f"need at least 3 samples to make a triangle, got {n}")
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise ValueError("pd.points must be a finite (n, 3) array")
+    if n * (_CAP * 48 + 1024) > ram_bytes() // 2:
+        raise MemoryError(f"{n} samples need more memory than half of this machine's RAM")
+    cells = _Cells(surf)
+    res = cells.residual(pts)
+    off = res > _ON_SURFACE
+    if off.any():
+        i = int(np.argmax(off))
+        raise ValueError(
+            f"{int(off.sum())} of {n} samples are not on this isosurface (first: sample {i} at "
+            f"{pts[i].tolist()}); mesh a PoissonDisk made from the same surface"
+        )
+    rho, uniform = _reach(pd)
+    order = np.lexsort((np.arange(n), -rho))  # rank: reach descending, then index
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+    ptr0, nbr0 = _neighbours(pts, rho, uniform)
+    counts = np.diff(ptr0)[order]
+    ptr = np.zeros(n + 1, np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    gather = np.repeat(ptr0[order] - ptr[:-1], counts) + np.arange(ptr[-1])
+    nbr = rank[nbr0[gather]]
+    pr, rr = pts[order], rho[order]
+
+    faces, xs = [], []
+    for a0 in range(0, n, _CHUNK):
+        a1 = min(n, a0 + _CHUNK)
+        cap = _CAP
+        while True:
+            out, cnt, x = _facets(
+                pr, rr, ptr, nbr, cells.keys, cells.vals, cells.org0, cells.h, cells.dims,
+                sign, cap, _TIE, a0, a1,
+            )  # fmt: skip
+            if cnt.max(initial=0) <= cap:
+                break
+            cap = int(cnt.max())
+        keep = out[:, :, 0] >= 0
+        faces.append(out[keep])
+        xs.append(x[keep])
+    faces = order[np.concatenate(faces)] if faces else np.zeros((0, 3), np.int64)
+    xs = np.concatenate(xs) if xs else np.zeros((0, 3))
+
+    mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
+    mesh.metadata.update(_topology(faces, n, pts, cells, float(rho.max())))
+    mesh.metadata.update(
+        crossings=xs,
+        radius=float(pd.radius),
+        seconds=time.perf_counter() - t0,
+    )
+    return mesh
+
+
+def _topology(faces: np.ndarray, n: int, pts: np.ndarray, cells: _Cells, reach: float) -> dict:
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    code, mult = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    boundary = np.stack([code[mult == 1] // n, code[mult == 1] % n], axis=1)
+    mid = pts[boundary].mean(axis=1) if boundary.size else np.zeros((0, 3))
+    # the surface ends on the volume's box: edges there are the surface's own boundary
+    h = cells.h
+    box_lo, box_hi = cells.org0, cells.hi
+    near = np.minimum(mid - box_lo, box_hi - mid) <= reach + h.max() if mid.size else mid
+    used = np.unique(faces)
+    return dict(
+        samples=int(n),
+        faces=int(faces.shape[0]),
+        boundary_edges=int(boundary.shape[0]),
+        box_boundary_edges=int(np.sum(np.any(near, axis=1))) if mid.size else 0,
+        non_manifold_edges=int(np.sum(mult > 2)),
+        isolated_vertices=int(n - used.size),
+        euler=int(used.size - code.size + faces.shape[0]),
+    )
+
+
+# ----------------------------------------------------------------------------- open surfaces
+
+
+def inside_of(vol: Volume, level) -> str:
+    """Guess which side of ``level`` is inside from the volume's border samples.
+
+    Objects are usually surrounded by background: if most border samples are
+    below the level (dark air around bright bone), the inside is ``"above"``.
+    """
+    if not isinstance(vol, Volume):
+        raise TypeError(f"expected an isojax.Volume, got {type(vol).__name__}")
+    v = vol.values
+    border = np.concatenate(
+        [np.ravel(x) for x in (v[0], v[-1], v[:, 0], v[:, -1], v[:, :, 0], v[:, :, -1])]
+    )
+    return "above" if np.mean(border < float(level)) >= 0.5 else "below"
+
+
+def close_surface(vol: Volume, level, *, inside: str | None = None, width: int = 1) -> Volume:
+    """The volume padded by ``width`` samples of "outside", so every level set closes.
+
+    CT objects are often cut by the scan's box, where their isosurface ends;
+    meshes of it then have boundary edges along the box. Padding with a value on
+    the outside of ``level`` closes the surface there (as the CGAL mesher needs).
+    World coordinates are kept (the origin moves out by ``width`` voxels), but
+    the box grows, and with it the normalised unit.
+
+    ``inside`` defaults to :func:`inside_of`.
+    """
+    if not isinstance(vol, Volume):
+        raise TypeError(f"expected an isojax.Volume, got {type(vol).__name__}")
+    if isinstance(width, bool) or not isinstance(width, int | np.integer) or width < 1:
+        raise ValueError(f"width must be a positive integer, got {width!r}")
+    c = float(level)
+    if not np.isfinite(c):
+        raise ValueError(f"level must be finite, got {level!r}")
+    inside = inside_of(vol, c) if inside is None else inside
+    sign = _sign(inside)
+    lo, hi = vol.value_range()
+    gap = max(hi - lo, abs(c), 1.0)
+    outside = c + sign * gap  # "below" inside: outside is above the level
+    values = np.asarray(vol.values)
+    if np.issubdtype(values.dtype, np.integer):
+        info = np.iinfo(values.dtype)
+        if not info.min <= outside <= info.max:
+            values = values.astype(np.float32)
+        else:
+            outside = np.floor(outside) if sign < 0 else np.ceil(outside)
+    padded = np.pad(values, int(width), mode="constant", constant_values=outside)
+    return Volume(padded, spacing=vol.spacing, origin=vol.origin - int(width) * vol.spacing)
