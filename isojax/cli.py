@@ -1,4 +1,5 @@
-"""Command-line interface: ``isojax sample``, ``area``, ``poisson-disk``, ``examples``.
+"""Command-line interface: ``isojax sample``, ``area``, ``poisson-disk``, ``mesh``, ``quality``,
+``examples``.
 
 ::
 
@@ -9,6 +10,10 @@
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
     isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
                   [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
+    isojax mesh   VOLUME [--level C] -r R [--adaptive] [--lam L] [--close]
+                  [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
+                  -o OUT.(ply|obj|stl|off) [--quiet]
+    isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json]
     isojax examples
 
 ``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
@@ -32,6 +37,7 @@ __all__ = ["main"]
 
 PROG = "isojax"
 OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
+MESH_FORMATS = (".ply", ".obj", ".stl", ".off")
 PROGRESS_MIN_POINTS = 1_000_000
 DEFAULT_AREA_N = 1_000_000
 
@@ -170,6 +176,72 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     pp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pp.set_defaults(func=_cmd_poisson)
+
+    pm = sub.add_parser(
+        "mesh", help="Poisson-disk sampling then restricted-Delaunay meshing of the isosurface"
+    )
+    add_volume_args(pm)
+    pm.add_argument(
+        "-r",
+        "--radius",
+        type=float,
+        required=True,
+        metavar="R",
+        help="disk radius in the normalised unit (the volume's longest box edge = 1); "
+        "edges come out in [R, 2R]",
+    )
+    pm.add_argument(
+        "--adaptive",
+        action="store_true",
+        help="radii from the surface curvature, in [R, LAM * R] (isojax.curvature_radius)",
+    )
+    pm.add_argument("--lam", type=float, default=8.0, metavar="LAM", help="max/min radius (8)")
+    pm.add_argument(
+        "--close",
+        action="store_true",
+        help="pad the volume with one voxel of 'outside' so a surface cut by the volume's "
+        "box closes there (otherwise the mesh has boundary edges along the box)",
+    )
+    pm.add_argument(
+        "--inside",
+        choices=("auto", "below", "above"),
+        default="auto",
+        help="which side of the level is the solid, for outward normals: 'below' (distance "
+        "fields), 'above' (CT), or 'auto' (from the volume's border; default)",
+    )
+    pm.add_argument(
+        "-o", "--output", required=True, metavar="OUT", help="output mesh: .ply .obj .stl .off"
+    )
+    pm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    pm.set_defaults(func=_cmd_mesh)
+
+    pq = sub.add_parser(
+        "quality", help="mesh quality (the paper's Table 2 statistics), optionally distances"
+    )
+    pq.add_argument("mesh", metavar="MESH", help="a triangle mesh file (.ply .obj .stl .off ...)")
+    pq.add_argument(
+        "--reference",
+        default=None,
+        metavar="VOLUME",
+        help="a volume (file or built-in example): report Hausdorff and RMS distances to a "
+        "marching-cubes mesh of its isosurface at --level, refined --refine times",
+    )
+    pq.add_argument(
+        "--level", type=float, default=None, metavar="C", help="isovalue of the reference"
+    )
+    pq.add_argument(
+        "--spacing",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("SX", "SY", "SZ"),
+        help="voxel size of the reference volume (replaces the file's spacing)",
+    )
+    pq.add_argument(
+        "--refine", type=int, default=4, metavar="K", help="reference refinement (default 4)"
+    )
+    pq.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    pq.set_defaults(func=_cmd_quality)
 
     pe = sub.add_parser("examples", help="list the built-in example volumes")
     pe.set_defaults(func=_cmd_examples)
@@ -443,6 +515,127 @@ def _cmd_poisson(args) -> int:
         f"{info.iterations} gap-filling iterations; {info.seconds:.3g} s, "
         f"{info.points_per_second:,.0f} points/s"
     )
+    return 0
+
+
+def _mesh_format(path: str) -> str:
+    suffix = Path(path).suffix.lower()
+    if suffix not in MESH_FORMATS:
+        raise CLIError(
+            f"unknown mesh format {suffix or '(no suffix)'!r} of {path!r}: use one of "
+            f"{', '.join(MESH_FORMATS)}"
+        )
+    parent = Path(path).expanduser().parent
+    if not parent.is_dir():
+        raise CLIError(f"output directory does not exist: {str(parent)!r}")
+    return suffix
+
+
+def _cmd_mesh(args) -> int:
+    import jax
+
+    import isojax
+
+    fmt = _mesh_format(args.output)  # before any work
+    _check_seed(args.seed)
+    vol, surf, level = _load_surface(args)
+    inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
+    if args.close:
+        vol = isojax.close_surface(vol, level, inside=inside)
+        surf = isojax.isosurface(vol, level)
+    adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam) if args.adaptive else None
+    progress = None if args.quiet else _Progress(None)
+    try:
+        pd, info = isojax.poisson_disk(
+            jax.random.key(args.seed),
+            surf,
+            args.radius,
+            adaptive=adaptive,
+            lam=args.lam,
+            progress=progress,
+        )
+    finally:
+        if progress is not None:
+            progress.close()
+    if not args.quiet:
+        print(f"meshing {len(pd)} samples ...", file=sys.stderr)
+    mesh = isojax.restricted_delaunay(pd, surf, inside=inside)
+    mesh.export(args.output, file_type=fmt[1:])
+    md = mesh.metadata
+    tq = isojax.triangle_quality(mesh.vertices, mesh.faces)
+    print(
+        f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces -> {args.output} "
+        f"(r = {info.radius:.6g} normalised, {info.radius * surf.scale:.6g} world; "
+        f"inside {inside})"
+    )
+    print(
+        f"angles {tq['min_angle'].min():.2f}..{tq['max_angle'].max():.2f} deg, Q1 min "
+        f"{tq['q1'].min():.3f}; Euler characteristic {md['euler']}; boundary edges "
+        f"{md['boundary_edges']} ({md['box_boundary_edges']} on the volume's box), "
+        f"non-manifold edges {md['non_manifold_edges']}"
+    )
+    print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
+    if md["box_boundary_edges"] and not args.close:
+        print("the surface is cut by the volume's box; --close closes it there")
+    return 0
+
+
+def _load_mesh(path: str):
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no such mesh file: {path}")
+    try:
+        mesh = trimesh.load(str(p), force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types on unreadable input
+        raise CLIError(
+            f"{path} is not a readable triangle mesh ({type(e).__name__}: {e})"
+        ) from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise CLIError(f"{path} holds no triangles: not a triangle mesh")
+    return mesh
+
+
+def _cmd_quality(args) -> int:
+    import json
+
+    import isojax
+
+    if args.reference is None and (args.level is not None or args.spacing is not None):
+        raise CLIError("--level and --spacing describe the --reference volume: give it too")
+    mesh = _load_mesh(args.mesh)
+    ref = None
+    if args.reference is not None:
+        _, surf, _ = _load_surface(
+            argparse.Namespace(volume=args.reference, level=args.level, spacing=args.spacing)
+        )
+        ref = isojax.marching_cubes(surf, refine=args.refine)
+    q = isojax.mesh_quality(mesh, reference=ref)
+    if args.json:
+        print(json.dumps(q, indent=1))
+        return 0
+    print(f"{args.mesh}: {q['vertices']} vertices, {q['faces']} faces")
+    print(
+        f"Q1 min/avg {q['q1_min']:.4f}/{q['q1_avg']:.4f}  Q2 min/avg "
+        f"{q['q2_min']:.4f}/{q['q2_avg']:.4f}"
+    )
+    print(
+        f"angles {q['angle_min']:.2f}..{q['angle_max']:.2f} deg, "
+        f"{q['pct_angle_below_30']:.2f} % of triangles with an angle < 30 deg, "
+        f"valence 5-7: {q['v567']:.2f} %"
+    )
+    print(
+        f"Euler characteristic {q['euler']}; boundary edges {q['boundary_edges']}, "
+        f"non-manifold edges {q['non_manifold_edges']}, degenerate faces "
+        f"{q['degenerate_faces']}"
+    )
+    if ref is not None:
+        print(
+            f"Hausdorff {q['hausdorff']:.4f} %, RMS {q['rms']:.4f} % of the diagonal "
+            f"({q['diagonal']:.6g}), against marching cubes refined {args.refine}x "
+            f"({len(ref.vertices)} vertices)"
+        )
     return 0
 
 

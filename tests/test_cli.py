@@ -171,6 +171,65 @@ def test_poisson_disk_errors(tmp_path, capsys, args, message):
     assert message in err and "isojax: error:" in err
 
 
+def test_mesh_and_quality(tmp_path, capsys):
+    import trimesh
+
+    out = tmp_path / "sphere.ply"
+    code, stdout, err = run(capsys, "mesh", "sphere", "-r", 0.06, "-o", out, "-q")
+    assert code == 0, err
+    assert "Euler characteristic 2" in stdout and "inside below" in stdout
+    mesh = trimesh.load(out, process=False)
+    assert mesh.is_watertight and mesh.volume > 0  # outward normals
+    ang = np.degrees(mesh.face_angles)
+    assert ang.min() >= 30 - 1e-4 and ang.max() <= 120 + 1e-4
+    code, stdout, err = run(capsys, "quality", out, "--reference", "sphere", "--refine", 2)
+    assert code == 0, err
+    assert "Hausdorff" in stdout and "Euler characteristic 2" in stdout
+    code, stdout, err = run(capsys, "quality", out, "--json")
+    q = __import__("json").loads(stdout)
+    assert q["euler"] == 2 and q["pct_angle_below_30"] == 0 and math.isnan(q["hausdorff"])
+    # a surface cut by the box: boundary edges on the box, unless --close
+    vol = isojax.examples.sphere(24, radius=0.6)
+    np.save(tmp_path / "cut.npy", np.asarray(vol.values))
+    for flags, closed in (([], False), (["--close"], True)):
+        obj = tmp_path / "cut.obj"
+        code, stdout, err = run(
+            capsys, "mesh", tmp_path / "cut.npy", "--level", 0, "-r", 0.08, *flags, "-o", obj, "-q"
+        )
+        assert code == 0, err
+        assert ("cut by the volume's box" in stdout) != closed
+        assert trimesh.load(obj, process=False).is_watertight == closed
+    code, stdout, err = run(
+        capsys,
+        "mesh",
+        "torus",
+        "-r",
+        0.03,
+        "--adaptive",
+        "--lam",
+        2,
+        "-o",
+        tmp_path / "t.stl",
+        "-q",
+    )
+    assert code == 0 and "Euler characteristic 0" in stdout, err
+
+
+def test_mesh_and_quality_errors(tmp_path, capsys):
+    code, _, err = run(capsys, "mesh", "sphere", "-r", 0.1, "-o", tmp_path / "m.xyz")
+    assert code == 2 and "mesh format" in err
+    code, _, err = run(capsys, "mesh", "sphere", "-r", -0.1, "-o", tmp_path / "m.ply", "-q")
+    assert code == 2 and "radius" in err
+    bad = tmp_path / "notamesh.obj"
+    bad.write_text("this is not a mesh\n")
+    code, _, err = run(capsys, "quality", bad)
+    assert code == 2 and "isojax: error:" in err and "mesh" in err and "Traceback" not in err
+    code, _, err = run(capsys, "quality", tmp_path / "missing.ply")
+    assert code == 2 and "no such mesh file" in err
+    code, _, err = run(capsys, "quality", bad, "--level", 1)
+    assert code == 2 and "--reference" in err
+
+
 def test_examples(capsys):
     code, out, _ = run(capsys, "examples")
     assert code == 0
