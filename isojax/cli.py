@@ -10,7 +10,7 @@
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
     isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
                   [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
-    isojax mesh   VOLUME [--level C] -r R [--adaptive] [--lam L] [--close]
+    isojax mesh   VOLUME [--level C] -r R [--adaptive [--lam L] [--grade G]] [--close]
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
                   -o OUT.(ply|obj|stl|off) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json]
@@ -38,6 +38,7 @@ __all__ = ["main"]
 PROG = "isojax"
 OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
 MESH_FORMATS = (".ply", ".obj", ".stl", ".off")
+MESH_GRADE = 0.15
 PROGRESS_MIN_POINTS = 1_000_000
 DEFAULT_AREA_N = 1_000_000
 
@@ -196,6 +197,14 @@ def _build_parser() -> argparse.ArgumentParser:
         help="radii from the surface curvature, in [R, LAM * R] (isojax.curvature_radius)",
     )
     pm.add_argument("--lam", type=float, default=8.0, metavar="LAM", help="max/min radius (8)")
+    pm.add_argument(
+        "--grade",
+        type=float,
+        default=MESH_GRADE,
+        metavar="G",
+        help=f"with --adaptive: radius growth limit per unit length (default {MESH_GRADE}; "
+        "keeps neighbouring disks alike, hence the angles large)",
+    )
     pm.add_argument(
         "--close",
         action="store_true",
@@ -543,7 +552,9 @@ def _cmd_mesh(args) -> int:
     if args.close:
         vol = isojax.close_surface(vol, level, inside=inside)
         surf = isojax.isosurface(vol, level)
-    adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam) if args.adaptive else None
+    adaptive = None
+    if args.adaptive:
+        adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam, grade=args.grade)
     progress = None if args.quiet else _Progress(None)
     try:
         pd, info = isojax.poisson_disk(

@@ -49,6 +49,7 @@ numba), bit-identical to the numpy :func:`_split` that adaptive sampling uses.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Callable
@@ -590,8 +591,8 @@ def _radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> 
 def _vertex_curvature(vol, surf: Isosurface):
     """Max |principal curvature| (world units) at the unique grid vertices of the cells.
 
-    Returns ``kappa`` (V,), ``ok`` (V,) (nonzero gradient) and ``inv`` (M * 8,)
-    mapping each cell corner to its vertex.
+    Returns ``kappa`` (V,), ``ok`` (V,) (nonzero gradient), ``inv`` (M * 8,)
+    mapping each cell corner to its vertex, and the vertices' sorted linear grid indices (V,).
     """
     values = np.asarray(vol.values)
     sp = np.asarray(vol.spacing, np.float64)
@@ -624,11 +625,17 @@ def _vertex_curvature(vol, surf: Isosurface):
     proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
     s = proj @ h @ proj
     kappa = np.where(ok, np.abs(np.linalg.eigvalsh(s)).max(axis=1) / np.where(ok, gn, 1.0), 0.0)
-    return kappa, ok, inv
+    return kappa, ok, inv, uniq
 
 
 def curvature_radius(
-    vol, surf: Isosurface, radius: float, lam: float = 8.0, *, quantile: float = 0.95
+    vol,
+    surf: Isosurface,
+    radius: float,
+    lam: float = 8.0,
+    *,
+    quantile: float = 0.95,
+    grade: float | None = None,
 ) -> np.ndarray:
     """Curvature-driven radius field for adaptive sampling, (M, 8) in the normalised unit.
 
@@ -640,6 +647,13 @@ def curvature_radius(
     ``kappa`` over those vertices: the most curved ``1 - quantile`` get ``r``,
     flatter parts up to ``lam r``. Pass it as ``poisson_disk(..., adaptive=...)``.
 
+    ``grade`` (optional, > 0) limits how fast the radius may grow: the field is
+    lowered to the largest one with ``r(x) <= r(y) + grade * |x - y|`` between
+    neighbouring grid vertices (a size-field gradation, as in mesh generation).
+    Curvature from noisy CT changes abruptly; a graded field keeps neighbouring
+    disks of similar size, which is what keeps the restricted Delaunay
+    triangles' angles away from 0 (e.g. ``grade=0.2``).
+
     >>> import isojax
     >>> vol = isojax.examples.torus(32)
     >>> surf = isojax.isosurface(vol, 0.0)
@@ -650,13 +664,48 @@ def curvature_radius(
     r, lam = _check_radius(radius), _check_lam(lam)
     if not 0 < quantile <= 1:
         raise ValueError(f"quantile must be in (0, 1], got {quantile}")
-    kappa, ok, inv = _vertex_curvature(vol, surf)
+    kappa, ok, inv, uniq = _vertex_curvature(vol, surf)
     kappa = kappa * vol.scale  # per normalised unit
     kq = float(np.quantile(kappa[ok], quantile)) if np.any(ok) else 0.0
     with np.errstate(divide="ignore", invalid="ignore"):
         rad = np.where(kappa > 0, r * kq / kappa, lam * r)
     rad = np.clip(np.nan_to_num(rad, nan=lam * r, posinf=lam * r), r, lam * r)
+    if grade is not None:
+        grade = float(grade)
+        if not (math.isfinite(grade) and grade > 0):
+            raise ValueError(
+                f"grade must be a positive number (radius growth per unit), got {grade}"
+            )
+        rad = _graded(rad, uniq, vol, grade)
     return rad[inv].reshape(-1, 8)
+
+
+def _graded(rad, lin, vol, grade):
+    """Lower ``rad`` (at grid vertices ``lin``, sorted) until ``r_i <= r_j + grade d_ij``
+    for every pair of 26-neighbours in the set (d in the normalised unit); converges in at
+    most (max - min) / (grade * h) sweeps."""
+    shape = np.asarray(vol.values.shape)
+    sp = np.asarray(vol.spacing, np.float64) / vol.scale
+    ijk = np.stack(np.unravel_index(lin, tuple(shape)), axis=1)
+    pairs = []
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        if d == (0, 0, 0):
+            continue
+        q = ijk + np.asarray(d)
+        inb = np.all((q >= 0) & (q < shape), axis=1)
+        ql = np.ravel_multi_index(tuple(np.clip(q, 0, shape - 1).T), tuple(shape))
+        j = np.minimum(np.searchsorted(lin, ql), lin.size - 1)
+        hit = inb & (lin[j] == ql)
+        i = np.flatnonzero(hit)
+        pairs.append((i, j[hit], grade * float(np.linalg.norm(np.asarray(d) * sp))))
+    rad = rad.copy()
+    while True:
+        new = rad.copy()
+        for i, j, step in pairs:
+            np.minimum.at(new, i, rad[j] + step)
+        if np.array_equal(new, rad):
+            return rad
+        rad = new
 
 
 # ----------------------------------------------------------------------------- public API

@@ -315,7 +315,7 @@ def test_vertex_curvature_of_sphere():
     """Level sets of a sphere distance field through a vertex p are spheres of radius |p|."""
     vol = isojax.examples.sphere(48)
     surf = isojax.isosurface(vol, 0.0)
-    kappa, ok, inv = P._vertex_curvature(vol, surf)
+    kappa, ok, inv, _ = P._vertex_curvature(vol, surf)
     org = np.asarray(surf.origin, np.float64)
     size = np.asarray(surf.size, np.float64)
     corner = (org[:, None, :] + size[:, None, :] * P._OFF[None]).reshape(-1, 3)
@@ -344,6 +344,44 @@ def test_curvature_radius_field():
     assert tips.size and poles.size
     assert poles.mean() > 3 * tips.mean()
     assert isojax.coverage(jax.random.key(16), pd, es, n=200_000).ratio <= 1.0 + 1e-6
+
+
+def test_curvature_radius_grade():
+    """A graded field is the largest one below the raw field that grows at most ``grade``
+    per unit between neighbouring grid vertices (checked against a brute-force relaxation
+    on the unique corners) and leaves a field that already satisfies it unchanged."""
+    vol = isojax.examples.torus(32)
+    surf = isojax.isosurface(vol, 0.0)
+    raw = isojax.curvature_radius(vol, surf, 0.01, 8.0, quantile=0.3)
+    g = isojax.curvature_radius(vol, surf, 0.01, 8.0, quantile=0.3, grade=0.01)
+    assert np.all(g <= raw + 1e-15) and np.any(g < raw - 1e-6)
+    org = np.asarray(surf.origin, np.float64)[np.asarray(surf.valid)]
+    size = np.asarray(surf.size, np.float64)[np.asarray(surf.valid)]
+    x = ((org[:, None, :] + size[:, None, :] * P._OFF[None]) / vol.scale).reshape(-1, 3)
+    key = np.round((x - x.min(axis=0)) / (size[0, 0] / vol.scale)).astype(np.int64)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    xs, rs, rr = x[first], g.reshape(-1)[first], raw.reshape(-1)[first]
+    assert np.allclose(g.reshape(-1), rs[inv.reshape(-1)])  # one value per grid vertex
+    h = size[0, 0] / vol.scale
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(xs).query_pairs(np.sqrt(3) * h * 1.001, output_type="ndarray")
+    d = np.linalg.norm(xs[pairs[:, 0]] - xs[pairs[:, 1]], axis=1)
+    assert np.all(np.abs(rs[pairs[:, 0]] - rs[pairs[:, 1]]) <= 0.01 * d * (1 + 1e-6))
+    # brute force: Bellman-Ford from the raw values over the same pairs
+    want = rr.copy()
+    for _ in range(10_000):
+        new = want.copy()
+        np.minimum.at(new, pairs[:, 0], want[pairs[:, 1]] + 0.01 * d)
+        np.minimum.at(new, pairs[:, 1], want[pairs[:, 0]] + 0.01 * d)
+        if np.array_equal(new, want):
+            break
+        want = new
+    np.testing.assert_allclose(rs, want, rtol=1e-6)
+    again = isojax.curvature_radius(vol, surf, 0.01, 8.0, quantile=0.3, grade=1e6)
+    np.testing.assert_array_equal(again, raw)
+    with pytest.raises(ValueError, match="grade"):
+        isojax.curvature_radius(vol, surf, 0.01, 8.0, grade=0.0)
 
 
 # ------------------------------------------------------------------ count mode
