@@ -39,7 +39,40 @@ def main():
     plot.spectrum(spec, title="DDA spectrum of the bunny's Poisson-disk set").savefig(
         OUT / "bunny_spectrum.png", dpi=80
     )
+    headsq_meshes()
     return len(pd), info.maximal
+
+
+def headsq_meshes():
+    """Marching cubes vs Poisson-disk + restricted Delaunay on the CT head, around the ear."""
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    vol = isojax.load(DATA / "headsq.nrrd")
+    surf = isojax.isosurface(vol, 500.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
+    mesh = isojax.restricted_delaunay(pd, surf, inside="above")
+    v, f, _, _ = marching_cubes(
+        np.asarray(vol.values, np.float32),
+        500.0,
+        spacing=tuple(vol.spacing),
+        gradient_direction="ascent",
+    )
+    mc = trimesh.Trimesh(v + vol.origin, f, process=False)
+    p = mesh.vertices
+    ear = p[p[:, 0] < p[:, 0].min() + 25].mean(axis=0)  # the head's -x side
+    box = (ear - [30, 45, 45], ear + [30, 45, 45])
+    fig = plot.meshes(
+        mc,
+        mesh,
+        box=box,
+        view=(5, 180),
+        titles=[
+            f"marching cubes ({len(mc.vertices):,} vertices)",
+            f"isojax: Poisson-disk + restricted Delaunay ({len(mesh.vertices):,})",
+        ],
+    )
+    fig.savefig(OUT / "headsq_meshes.png", dpi=80, bbox_inches="tight")
 
 
 if __name__ == "__main__":

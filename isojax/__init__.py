@@ -13,7 +13,9 @@ from .poisson import (
     curvature_radius,
     poisson_disk,
 )
+from .quality import marching_cubes, mesh_quality, point_mesh_distance, triangle_quality
 from .sampling import RegionTable, SampleInfo, region_table, sample, sample_with_normals
+from .sdf import mesh_sdf
 from .surface import EmptySurfaceError, Isosurface, isosurface
 from .volume import Volume
 
@@ -40,9 +42,15 @@ __all__ = [
     "keep_freed_memory",
     "load",
     "load_raw",
+    "marching_cubes",
+    "mesh_quality",
+    "mesh_sdf",
+    "point_mesh_distance",
     "poisson_disk",
     "region_table",
     "restricted_delaunay",
     "sample",
     "sample_with_normals",
+    "scale",
+    "triangle_quality",
 ]

@@ -1,4 +1,4 @@
-"""Figures of samples, spectra and convergence (matplotlib, imported lazily).
+"""Figures of samples, spectra, convergence and meshes (matplotlib, imported lazily).
 
 Every function returns a :class:`matplotlib.figure.Figure` built without
 ``pyplot`` (no global state, nothing is shown); save it with
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["samples", "histogram", "spectrum", "convergence"]
+__all__ = ["samples", "histogram", "spectrum", "convergence", "meshes"]
 
 
 def _figure(figsize):
@@ -121,4 +121,66 @@ def convergence(*runs, labels=None, title=None):
         ax.legend()
     if title:
         ax.set_title(title)
+    return fig
+
+
+_QUALITY = {"q1": "Q1", "q2": "Q2", "min_angle": "smallest angle (deg)"}
+
+
+def meshes(*items, color: str = "min_angle", titles=None, view=(20.0, -60.0), box=None):
+    """Triangle meshes side by side, each triangle coloured by its quality.
+
+    ``items``: ``trimesh.Trimesh`` objects (e.g. marching cubes and a restricted
+    Delaunay mesh of the same surface); ``color``: ``"min_angle"`` (degrees, on a
+    0–60 scale: the 30° guarantee is the scale's middle), ``"q1"`` or ``"q2"`` (0–1),
+    from :func:`isojax.triangle_quality`. ``box``: optional ``(lo, hi)`` world corners
+    to crop all meshes to (triangles whose centroid lies inside), e.g. a close-up.
+    """
+    from matplotlib import colormaps
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from .quality import triangle_quality
+
+    if not items:
+        raise ValueError("give at least one mesh")
+    if color not in _QUALITY:
+        raise ValueError(f"color must be one of {tuple(_QUALITY)}, got {color!r}")
+    if titles is not None and len(titles) != len(items):
+        raise ValueError(f"give one title per mesh ({len(items)}), got {len(titles)}")
+    top = 60.0 if color == "min_angle" else 1.0
+    fig = _figure((4.2 * len(items) + 0.8, 4.4))
+    axes = [fig.add_subplot(1, len(items), i + 1, projection="3d") for i in range(len(items))]
+    cmap = colormaps["RdYlGn"]
+    lo_all, hi_all = None, None
+    for i, (ax, m) in enumerate(zip(axes, items, strict=True)):
+        v, f = np.asarray(m.vertices, float), np.asarray(m.faces)
+        if box is not None:
+            c = v[f].mean(axis=1)
+            f = f[np.all((c >= box[0]) & (c <= box[1]), axis=1)]
+            if f.shape[0] == 0:
+                raise ValueError(f"mesh {i} has no triangle inside the box")
+        q = triangle_quality(v, f)[color]
+        tri = v[f]
+        coll = Poly3DCollection(
+            tri, facecolors=cmap(np.clip(q / top, 0, 1)), edgecolors="k", linewidths=0.08
+        )
+        ax.add_collection3d(coll)
+        lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+        lo_all = lo if lo_all is None else np.minimum(lo_all, lo)
+        hi_all = hi if hi_all is None else np.maximum(hi_all, hi)
+        ax.view_init(*view)
+        ax.set_axis_off()
+        if titles is not None:
+            ax.set_title(titles[i], fontsize=9)
+    for ax in axes:
+        ax.set_xlim(lo_all[0], hi_all[0])
+        ax.set_ylim(lo_all[1], hi_all[1])
+        ax.set_zlim(lo_all[2], hi_all[2])
+        ax.set_box_aspect(np.maximum(hi_all - lo_all, 1e-12))
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    fig.colorbar(
+        ScalarMappable(Normalize(0, top), cmap), ax=axes, shrink=0.6, label=_QUALITY[color]
+    )
     return fig

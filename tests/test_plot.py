@@ -60,3 +60,25 @@ def test_spectrum_and_convergence(run):
         P.spectrum(np.zeros((3, 3)))
     with pytest.raises(ValueError, match="at least one"):
         P.convergence()
+
+
+def test_meshes_coloured_by_quality():
+    import trimesh
+
+    a = trimesh.creation.icosphere(2)
+    b = trimesh.creation.box()
+    fig = P.meshes(a, b, color="q1", titles=["ico", "box"])
+    assert isinstance(fig, Figure) and len(fig.axes) == 3  # two meshes + colour bar
+    assert png_bytes(fig)[:4] == b"\x89PNG"
+    coll = fig.axes[0].collections[0]
+    assert len(coll.get_facecolor()) == len(a.faces)
+    fig = P.meshes(a, box=([-2, -2, 0], [2, 2, 2]))
+    assert len(fig.axes[0].collections[0].get_facecolor()) < len(a.faces)
+    with pytest.raises(ValueError, match="color"):
+        P.meshes(a, color="beauty")
+    with pytest.raises(ValueError, match="at least one"):
+        P.meshes()
+    with pytest.raises(ValueError, match="one title per mesh"):
+        P.meshes(a, b, titles=["x"])
+    with pytest.raises(ValueError, match="no triangle inside"):
+        P.meshes(a, box=([5, 5, 5], [6, 6, 6]))
