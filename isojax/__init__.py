@@ -51,6 +51,5 @@ __all__ = [
     "restricted_delaunay",
     "sample",
     "sample_with_normals",
-    "scale",
     "triangle_quality",
 ]
