@@ -1,6 +1,6 @@
 """isojax: unbiased sampling, integration and meshing of trilinear isosurfaces in JAX."""
 
-from . import analysis, examples
+from . import analysis, examples, scale
 from ._allocator import keep_freed_memory
 from .delaunay import close_surface, inside_of, restricted_delaunay
 from .integrate import Estimate, integrate
@@ -51,5 +51,6 @@ __all__ = [
     "restricted_delaunay",
     "sample",
     "sample_with_normals",
+    "scale",
     "triangle_quality",
 ]

@@ -112,6 +112,13 @@ def _volume(values, spacing, origin, override, path) -> Volume:
         raise type(e)(f"{path}: {e}") from e
 
 
+def _is_zarr(path: Path) -> bool:
+    """A zarr store: a ``.zarr`` suffix, or a directory with zarr metadata (v2 or v3)."""
+    return _suffix(path) == ".zarr" or (
+        path.is_dir() and any((path / m).exists() for m in ("zarr.json", ".zarray", ".zgroup"))
+    )
+
+
 def _natural_key(path: Path):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
 
@@ -310,6 +317,10 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
         * ``.tif``/``.tiff``: a multi-page stack whose pages are z slices
           (tifffile returns ``(z, y, x)``; the array is transposed to
           ``[x, y, z]``); spacing 1.
+        * ``.zarr`` (or a directory with zarr metadata): opened lazily as an
+          :class:`isojax.scale.ChunkedVolume` (needs the ``dask`` extra); the
+          array at the root, or ``key`` (default ``"values"``) of a group;
+          spacing and origin from its ``spacing``/``origin`` attributes.
         * directory: each ``.tif``/``.tiff`` file is one z slice ``(y, x)``,
           in order of file name (digit runs compare as numbers, so
           ``s2.tif`` comes before ``s10.tif``).
@@ -321,7 +332,7 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
         Voxel size along x, y, z (world units, e.g. mm). Replaces the spacing
         from the file; use it for formats without one (``.npy``, TIFF).
     key : str, optional
-        For ``.npz`` only: the name of the array holding the volume.
+        For ``.npz`` and zarr groups only: the name of the array holding the volume.
 
     Returns
     -------
@@ -353,8 +364,12 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
         if isinstance(path, str) and not p.suffix:
             hint = f" (built-in examples are: {', '.join(_examples.EXAMPLES)})"
         raise FileNotFoundError(f"no such file or directory: {str(p)!r}{hint}")
+    if _is_zarr(p):  # chunked storage: opened lazily, never read whole
+        from isojax.scale import open_zarr
+
+        return open_zarr(p, spacing=spacing, key=key)
     if key is not None and _suffix(p) != ".npz":
-        raise ValueError(f"key={key!r} only applies to .npz files, not {p.name!r}")
+        raise ValueError(f"key={key!r} only applies to .npz and zarr files, not {p.name!r}")
 
     if p.is_dir():
         values, sp, origin = _load_tiff_dir(p)

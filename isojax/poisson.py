@@ -814,7 +814,10 @@ def poisson_disk(
     return _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress)
 
 
-def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
+def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress, fixed=None):
+    """``fixed`` (k, 3) world points, uniform only: existing samples (of neighbouring
+    chunks, :func:`isojax.scale.poisson_disk`) that darts must not conflict with
+    and that cover fragments; they are not returned."""
     t0 = time.perf_counter()
     r_w = r * surf.scale
     valid = K.to_numpy(surf.valid)
@@ -837,6 +840,10 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
             f"{expect * _BYTES_PER_POINT / 2**30:.1f} GiB: choose a larger radius"
         )
     pack = _Packing(r_w, lam)
+    if fixed is not None and len(fixed) and field is None:
+        pack.points = np.asarray(fixed, np.float64).reshape(-1, 3)
+        pack.radii = np.full(pack.points.shape[0], r_w)
+    nfixed = pack.points.shape[0]
     chunk = int(min(1 << 16, max(64, 2 * expect)))
     ssize = K.to_numpy(surf.size).astype(np.float64)
     sorg = K.to_numpy(surf.origin).astype(np.float64)
@@ -920,7 +927,7 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
             break
         fr = split(fr)
         history.append(fr.n)
-    n = pack.points.shape[0]
+    n = pack.points.shape[0] - nfixed
     info = PoissonDiskInfo(
         count=n,
         proposals=int(counts.sum()),
@@ -939,7 +946,7 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress):
     if field is not None:
         full_field = np.zeros((surf.num_cells, 8))
         full_field[cells] = field
-    pd = PoissonDisk(pack.points, pack.radii, r, lam, surf.scale, full_field)
+    pd = PoissonDisk(pack.points[nfixed:], pack.radii[nfixed:], r, lam, surf.scale, full_field)
     return pd, info
 
 

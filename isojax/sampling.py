@@ -13,6 +13,7 @@ DESIGN §2 and the module docstring of :mod:`isojax._kernels`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import weakref
@@ -368,7 +369,10 @@ def sample(
     return pts, info
 
 
-def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, normals):
+def _sample(
+    key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, normals, *,
+    sharding=None,
+):
     key = _check_key(key)
     n = _check_n(n)
     density = _check_density(density)
@@ -381,17 +385,21 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
     if mode == "stratified":
         return _stratified(key, table, seeds, n, density, batch_size, progress, normals)
     batch = min(_pow2_batch(batch_size), _pow2_batch(2 * n + 1024))
+    draw, prob, alias, cols = K.draw_uniforms, table.prob, table.alias, table.cols
+    if sharding is not None:  # (lanes, replicated): isojax.scale.sample_sharded
+        draw = _sharded_draw(sharding[0])
+        prob, alias, cols, seeds = jax.device_put((prob, alias, cols, seeds), sharding[1])
     out = np.empty((n, 3), np.float32)
     out_n = np.empty((n, 3), np.float32) if normals else None
     counts = np.zeros(3, np.int64)
     got, start = 0, 0
 
     def launch(start):
-        slot, coin, xi, eta, u = K.draw_uniforms(
+        slot, coin, xi, eta, u = draw(
             seeds, jnp.uint32(start & 0xFFFFFFFF), jnp.uint32(start >> 32), batch=batch
         )
-        region = K.pick_regions(table.prob, table.alias, slot, coin, log2_slots=table.log2_slots)
-        row = K.gather_rows(table.cols, region)
+        region = K.pick_regions(prob, alias, slot, coin, log2_slots=table.log2_slots)
+        row = K.gather_rows(cols, region)
         return K.evaluate_batch(
             row, region, xi, eta, u, weights=weights, density=density, normals=normals
         )
@@ -428,6 +436,12 @@ def _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, pr
         pending = ahead if ahead is not None else (launch(start) if got < n else None)
     info = _info(counts, table)
     return out, out_n, info
+
+
+@functools.lru_cache(maxsize=8)
+def _sharded_draw(lanes):
+    """:func:`K.draw_uniforms` with its outputs split over devices (lane i: the same bits)."""
+    return jax.jit(K.draw_uniforms.__wrapped__, static_argnames=("batch",), out_shardings=lanes)
 
 
 def _pow2_batch(size: int) -> int:
