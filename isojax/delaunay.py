@@ -23,8 +23,10 @@ Because the crossing is within ``r`` of the vertices and samples are ``>= r``
 apart, every kept triangle has circumradius ``R <= r`` and edges ``>= r``: its
 angles lie in ``[30°, 120°]`` and its edges in ``[r, 2r]`` (DESIGN §4). Each
 facet is oriented so that its normal points out of the ``inside`` region at its
-crossing. Thin features (thinner than about ``r``) give non-manifold edges; they
-are counted in ``mesh.metadata``, not hidden.
+crossing. Where the surface has no feature size at the scale of ``r`` (features
+thinner than about ``r``; in noisy CT also near-pinches at saddles close to the
+level and sharp creases across voxel faces) a Voronoi cell spans two sheets and
+non-manifold edges appear; they are counted in ``mesh.metadata``, not hidden.
 
 Adaptive samplings use a per-sample reach ``rho_a``: the largest radius among
 the samples within ``2 r_a``. Where the radius field changes faster than that,
