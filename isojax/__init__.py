@@ -3,6 +3,7 @@
 from . import analysis, examples, scale
 from ._allocator import keep_freed_memory
 from .delaunay import close_surface, inside_of, restricted_delaunay
+from .gradients import Gradient, integrate_grad
 from .integrate import Estimate, integrate
 from .io import load, load_raw
 from .poisson import (
@@ -26,6 +27,7 @@ __all__ = [
     "close_surface",
     "Coverage",
     "Estimate",
+    "Gradient",
     "EmptySurfaceError",
     "Isosurface",
     "PoissonDisk",
@@ -38,6 +40,7 @@ __all__ = [
     "examples",
     "inside_of",
     "integrate",
+    "integrate_grad",
     "isosurface",
     "keep_freed_memory",
     "load",

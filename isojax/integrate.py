@@ -13,6 +13,14 @@ Proposals are stratified: every (cell, chart) region receives the same number
 whole computation has a fixed shape, runs under ``jit`` and ``vmap`` (over
 levels, volumes or keys), and the standard error follows from the within-region
 variances: ``Var = sum_r |r|^2 s_r^2 / per_region``.
+
+Gradients. ``jax.grad``, ``jax.jacfwd``, ``jit`` and ``vmap`` of the value with
+respect to the table's corner values, the level and ``params`` (``f(p, normal,
+params)``, or values ``f`` closes over) use the unbiased estimator of
+:mod:`isojax.gradients` (interior term by reparameterisation plus the crease
+terms where the surface meets cell faces), through a ``jax.custom_jvp`` whose
+tangent rule draws its own samples. The pathwise derivative of the estimator
+above would miss the crease terms (docs/gradients.md).
 """
 
 from __future__ import annotations
@@ -23,8 +31,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from . import _kernels as K
+from . import gradients as G
 from .surface import Isosurface
 
 __all__ = ["Estimate", "integrate"]
@@ -48,6 +58,7 @@ def integrate(
     *,
     weights: str = "continuous",
     regions: str = "bbox",
+    params=None,
 ) -> Estimate:
     """Estimate ``∫ f(p, normal) dA`` over the isosurface (``f=None``: the area).
 
@@ -67,6 +78,9 @@ def integrate(
     regions : {"bbox", "face"}
         Proposal rectangles: the exact chart bounding box (default) or the
         whole cell face (the paper's).
+    params : pytree of arrays, optional
+        If given, ``f`` is called as ``f(p, normal, params)``; ``jax.grad``
+        differentiates with respect to it (and to traced values ``f`` closes over).
 
     Returns
     -------
@@ -74,6 +88,17 @@ def integrate(
         ``value`` in world units² (times f), ``stderr`` its standard error,
         ``n`` the proposals in real (non-padding) cells. An empty surface gives
         exactly ``0 ± 0``. A table that overflowed its capacity gives NaN.
+
+    Notes
+    -----
+    The value is differentiable (``jax.grad``, ``jax.jacfwd``, under ``jit`` and
+    ``vmap``) with respect to ``surf.corners``, ``surf.level`` and ``params``,
+    through an unbiased gradient estimator with its own ``n`` interior
+    proposals and crease samples (:mod:`isojax.gradients`; use
+    :func:`isojax.integrate_grad` for standard errors). It needs
+    ``weights="continuous"`` (the step weights jump inside the surface); it is
+    first order only (``jax.hessian`` is not supported), and ``surf.origin``
+    and ``surf.size`` are constants.
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32, radius=0.4), 0.0)
@@ -83,10 +108,7 @@ def integrate(
     """
     if not isinstance(surf, Isosurface):
         raise TypeError(f"expected an isojax.Isosurface, got {type(surf).__name__}")
-    if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
-        raise ValueError(f"n must be a positive integer (static), got {n!r}")
-    if f is not None and not callable(f):
-        raise TypeError("f must be a function f(p, normal) -> scalar")
+    _check_common(n, f, params)
     if weights not in K.WEIGHTS:
         raise ValueError(f"weights must be one of {K.WEIGHTS}, got {weights!r}")
     if regions not in ("bbox", "face"):
@@ -100,6 +122,9 @@ def integrate(
     per_region = max(2, -(-n // (3 * m)))
     chunk = max(1, min(m, _LANES_PER_CHUNK // (3 * per_region)))
     seeds = K.seeds_from_key(key)
+    fp, allp = (
+        (None, ()) if f is None else G.hoist_closure(G.Integrand(f, params is not None), params)
+    )
     value, var = _integrate(
         seeds,
         surf.corners,
@@ -107,21 +132,118 @@ def integrate(
         surf.size,
         surf.level,
         surf.valid,
+        surf.overflow,
+        allp,
         per_region=per_region,
         chunk=chunk,
-        f=f,
+        f=fp,
         weights=weights,
         regions=regions,
+        grad=G.make_config(m, n, batches=1),
     )
-    value = jnp.where(surf.overflow, jnp.nan, value)
     count = jnp.sum(surf.valid, dtype=jnp.int32) * (3 * per_region)
     return Estimate(value, jnp.sqrt(var), count)
 
 
-@functools.partial(jax.jit, static_argnames=("per_region", "chunk", "f", "weights", "regions"))
+def _check_common(n, f, params):
+    if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
+        raise ValueError(f"n must be a positive integer (static), got {n!r}")
+    if f is not None and not callable(f):
+        raise TypeError("f must be a function f(p, normal) -> scalar")
+    if params is not None:
+        if f is None:
+            raise ValueError("params are passed to f(p, normal, params): give f as well")
+        for leaf in jax.tree_util.tree_leaves(params):
+            if not jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
+                raise TypeError(
+                    f"params must be a pytree of floating-point arrays, got a leaf of dtype "
+                    f"{jnp.result_type(leaf)}"
+                )
+
+
+class _Static(NamedTuple):
+    per_region: int
+    chunk: int
+    f: Callable | None
+    weights: str
+    regions: str
+    grad: G.GradConfig
+
+
+@functools.partial(
+    jax.jit, static_argnames=("per_region", "chunk", "f", "weights", "regions", "grad")
+)
 def _integrate(
-    seeds, corners, origin, size, level, valid, *, per_region, chunk, f, weights, regions
+    seeds,
+    corners,
+    origin,
+    size,
+    level,
+    valid,
+    overflow,
+    params,
+    *,
+    per_region,
+    chunk,
+    f,
+    weights,
+    regions,
+    grad,
 ):
+    st = _Static(per_region, chunk, f, weights, regions, grad)
+    return _core(st, seeds, corners, origin, size, level, valid, overflow, params)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _core(st, seeds, corners, origin, size, level, valid, overflow, params):
+    value, var = _forward(st, seeds, corners, origin, size, level, valid, params)
+    return jnp.where(overflow, jnp.nan, value), var
+
+
+def _is_zero(t):
+    return all(isinstance(x, SymbolicZero) for x in jax.tree_util.tree_leaves(t, is_leaf=_sz))
+
+
+def _sz(x):
+    return isinstance(x, SymbolicZero)
+
+
+def _dense(t, like):
+    return jnp.zeros_like(like) if isinstance(t, SymbolicZero) else t
+
+
+@functools.partial(_core.defjvp, symbolic_zeros=True)
+def _core_jvp(st, primals, tangents):
+    seeds, corners, origin, size, level, valid, overflow, params = primals
+    _, dc, _, _, dl, _, _, dp = tangents
+    value, var = _core(st, *primals)
+    if st.weights != "continuous":
+        raise ValueError(
+            "gradients of integrate need weights='continuous': the step weights "
+            "switch charts discontinuously inside the surface"
+        )
+    fp = G.Integrand(None, False) if st.f is None else st.f
+    tan = jnp.zeros((), jnp.float32)
+    if not (_is_zero(dc) and _is_zero(dl)):
+        g = G.corner_grads(seeds, corners, origin, size, level, valid, params, fp, st.grad)[0]
+        dz = _dense(dc, corners) - _dense(dl, level)
+        tan = tan + jnp.sum(g * dz)
+    if params != () and not _is_zero(dp):
+        dp = jax.tree_util.tree_map(lambda t, p: _dense(t, p), dp, params, is_leaf=_sz)
+        _, dv = jax.jvp(
+            lambda p: G.interior_value(seeds, corners, origin, size, level, valid, p, fp, st.grad)[
+                0
+            ],
+            (params,),
+            (dp,),
+        )
+        tan = tan + dv
+    tan = jnp.where(overflow, jnp.nan, tan)
+    return (value, var), (tan, jnp.zeros_like(var))
+
+
+def _forward(st, seeds, corners, origin, size, level, valid, params):
+    per_region, chunk, f, weights, regions = st[:5]
     m = corners.shape[0]
     nchunks = -(-m // chunk)
     pad = nchunks * chunk - m
@@ -156,7 +278,7 @@ def _integrate(
         if f is not None:
             p = jnp.stack([x.ravel() for x in point], axis=1)
             nn = jnp.stack([x.ravel() for x in normal], axis=1)
-            fv = jax.vmap(f)(p, nn)
+            fv = jax.vmap(f, in_axes=(0, 0, None))(p, nn, params)
             fv = jnp.asarray(fv, jnp.float32).reshape(inside.shape)
             h = jnp.where(inside, w * fv, 0.0)
         mean = jnp.mean(h, axis=1)
