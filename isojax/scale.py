@@ -355,9 +355,7 @@ def save_zarr(path, vol, chunks=128, *, compressors="auto"):
     if not isinstance(vol, ChunkedVolume):
         raise TypeError(f"expected a Volume or ChunkedVolume, got {type(vol).__name__}")
     values = vol.values
-    if len({len(set(c[:-1])) <= 1 and c[-1] <= c[0] for c in values.chunks}) != 1 or not all(
-        len(set(c[:-1])) <= 1 and c[-1] <= c[0] for c in values.chunks
-    ):
+    if not all(len(set(c[:-1])) <= 1 and c[-1] <= c[0] for c in values.chunks):
         values = values.rechunk(chunks)  # zarr needs regular chunks
     z = zarr.create_array(
         store=str(path),
@@ -447,7 +445,10 @@ def _summary_task(block, offset, spacing, origin, level32, scale, opts, key_data
     out = {
         "lo": float(block.min()),
         "hi": float(block.max()),
-        "equal": _surface._has_value(block, np.float32(level32)) if block.ndim == 3 else False,
+        # (a last chunk one voxel thick owns no cells, but its values count here)
+        "equal": bool(np.any(block == np.float32(level32)))
+        if min(block.shape) < 2
+        else _surface._has_value(block, np.float32(level32)),
         "cells": 0,
         "regions": 0,
         "mass": 0.0,
@@ -559,7 +560,6 @@ class ChunkedIsosurface:
     area: np.ndarray
     area_var: np.ndarray
     options: dict
-    key_data: np.ndarray
 
     @property
     def num_cells(self) -> int:
@@ -650,7 +650,6 @@ def isosurface(
         area=np.array([r["area"] for r in res], np.float64),
         area_var=np.array([r["var"] for r in res], np.float64),
         options=opts,
-        key_data=key_data,
     )
 
 

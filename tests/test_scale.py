@@ -61,6 +61,14 @@ def test_chunk_tables_partition_the_in_memory_table(source):
     np.testing.assert_allclose(cs.mass.sum(), isojax.region_table(surf).mass, rtol=1e-6)
 
 
+def test_one_voxel_last_chunk():
+    # chunks (10, 10, 1): the last chunk owns no cells; its voxels are its neighbours' halo
+    vol = isojax.examples.sphere(21)
+    cs = scale.isosurface(scale.sphere(21, chunks=10), 0.0)
+    assert cs.volume.chunks[0] == (10, 10, 1)
+    assert cs.num_cells == isojax.isosurface(vol, 0.0).num_cells
+
+
 def test_level_nudged_like_in_memory():
     # integer data and an integer level: faces lie in the surface unless the level moves
     vals = (np.indices((12, 12, 12)).sum(axis=0) % 5).astype(np.int16)
