@@ -156,12 +156,14 @@ def test_zarr_round_trip(tmp_path, key):
     assert isojax.load(path, spacing=2.0).spacing.tolist() == [2.0, 2.0, 2.0]
 
 
-def test_local_cluster_end_to_end(key, sphere_cs):
+@pytest.mark.parametrize("processes", [False, True], ids=["threads", "processes"])
+def test_local_cluster_end_to_end(key, sphere_cs, processes):
+    # processes=True: worker processes unpickle the chunk tasks and compile their own kernels
     distributed = pytest.importorskip("distributed")
     local, _ = scale.sample(key, sphere_cs, 3000)
     with (
         distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
+            n_workers=2, threads_per_worker=1, processes=processes, dashboard_address=None
         ) as cluster,
         distributed.Client(cluster),
     ):
