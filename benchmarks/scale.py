@@ -74,17 +74,22 @@ SAMPLE_JOB = r"""
 import json, resource, sys, time
 import jax, numpy as np, isojax
 from isojax import scale
-src, n_pts = sys.argv[1], int(sys.argv[2])
+src, n_pts, keep = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "keep"
 t0 = time.perf_counter()
 if src.startswith("field:"):
     _, n, chunks = src.split(":")
     cv = scale.torus(int(n), chunks=int(chunks))
 else:
     cv = isojax.load(src)
-cs = scale.isosurface(cv, 0.0)
+cs = scale.isosurface(cv, 0.0, keep=keep)
 t1 = time.perf_counter()
 pts, info = scale.sample(jax.random.key(0), cs, n_pts)
 t2 = time.perf_counter()
+again = None
+if keep:  # a second call on the kept tables: proposals only
+    del pts
+    pts, info = scale.sample(jax.random.key(1), cs, n_pts)
+    again = time.perf_counter() - t2
 # the torus: every point within half a voxel of the exact surface
 q = np.hypot(np.hypot(pts[:, 0], pts[:, 1]) - 0.3, pts[:, 2]) - 0.1
 print(json.dumps({
@@ -92,6 +97,7 @@ print(json.dumps({
     "bytes": int(np.prod(cv.shape)) * cv.values.dtype.itemsize,
     "cells": cs.num_cells, "isosurface_s": t1 - t0, "sample_s": t2 - t1,
     "rate": n_pts / (t2 - t1), "rounds": info.rounds, "acceptance": info.acceptance,
+    "keep": keep, "sample_again_s": again,
     "max_dist_voxels": float(np.abs(q).max() / cv.spacing[0]),
     "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
 }))
@@ -165,8 +171,10 @@ def cores(rounds: int):
     return {"best": rows, "runs": runs}
 
 
-def sample_job(src, n_pts, label):
-    r = _run(SAMPLE_JOB, [src, n_pts])
+def sample_job(src, n_pts, label, keep=False):
+    r = _run(SAMPLE_JOB, [src, n_pts, "keep" if keep else "no"])
+    if keep:
+        label += f" (keep=True: tables kept; second call {r['sample_again_s']:.1f} s)"
     print(
         f"{label}: {r['shape']} {r['dtype']} ({r['bytes'] / 2**30:.1f} GiB) in {r['chunks']} "
         f"chunks, {r['cells']:,} boundary cells; isosurface {r['isosurface_s']:.1f} s, "
@@ -184,6 +192,7 @@ def zarr_bench(n, chunks, n_pts, tmp):
     print(f"written in {w['write_s']:.1f} s")
     r = sample_job(path, n_pts, "zarr")
     r["write_s"] = w["write_s"]
+    r["kept"] = sample_job(path, n_pts, "zarr", keep=True)
     shutil.rmtree(path, ignore_errors=True)
     return r
 

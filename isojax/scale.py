@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -439,8 +440,14 @@ def _chunk_surface(block, offset, spacing, origin, level32, scale, multiple=None
     )
 
 
-def _summary_task(block, offset, spacing, origin, level32, scale, opts, key_data, cid):
-    """Value range, exact-level flag, cells, proposal mass and a pilot area of one chunk."""
+def _summary_task(block, offset, spacing, origin, level32, scale, opts, key_data, cid, keep):
+    """Value range, exact-level flag, cells, proposal mass and a pilot area of one chunk
+    (``keep``: and its region table, or None)."""
+    out, table = _summary(block, offset, spacing, origin, level32, scale, opts, key_data, cid)
+    return (out, table) if keep else out
+
+
+def _summary(block, offset, spacing, origin, level32, scale, opts, key_data, cid):
     block = np.asarray(block)
     out = {
         "lo": float(block.min()),
@@ -456,15 +463,15 @@ def _summary_task(block, offset, spacing, origin, level32, scale, opts, key_data
         "var": 0.0,
     }
     if out["equal"]:
-        return out
+        return out, None
     surf = _chunk_surface(block, offset, spacing, origin, level32, scale)
     if surf is None:
-        return out
+        return out, None
     out["cells"] = int(np.count_nonzero(K.to_numpy(surf.valid)))
     try:
         table = region_table(surf, **opts)
     except EmptySurfaceError:
-        return out
+        return out, None
     out["regions"], out["mass"] = table.size, table.mass
     # pilot area W_c * accepted / proposals (binomial variance): sets proposal counts
     _, _, counts = _proposals(
@@ -472,7 +479,7 @@ def _summary_task(block, offset, spacing, origin, level32, scale, opts, key_data
     )
     p = counts[2] / _PILOT
     out["area"], out["var"] = table.mass * p, table.mass**2 * p * (1 - p) / _PILOT
-    return out
+    return out, table
 
 
 def _integrate_task(block, offset, spacing, origin, level32, scale, key_data, cid, per_region, kw):
@@ -524,7 +531,10 @@ def _proposals(table, seeds, count: int, normals: bool):
 
 def _sample_task(block, offset, spacing, origin, level32, scale, opts, key_data, salts, count, nrm):
     surf = _chunk_surface(block, offset, spacing, origin, level32, scale)
-    table = region_table(surf, **opts)
+    return _sample_kept(region_table(surf, **opts), key_data, salts, count, nrm)
+
+
+def _sample_kept(table, key_data, salts, count, nrm):
     seeds = K.seeds_from_key(_key_of(key_data, *salts))
     return _proposals(table, seeds, int(count), nrm)
 
@@ -549,6 +559,8 @@ class ChunkedIsosurface:
     cells, regions : (C,) int arrays
     mass, area, area_var : (C,) float arrays, world units²
     options : dict, the sampler options the masses belong to
+    tables : per chunk, its region table kept in the scheduler's memory (a
+        persisted ``dask.delayed``; ``keep=True``), or None: rebuilt per call
     """
 
     volume: ChunkedVolume
@@ -560,6 +572,7 @@ class ChunkedIsosurface:
     area: np.ndarray
     area_var: np.ndarray
     options: dict
+    tables: tuple | None = None
 
     @property
     def num_cells(self) -> int:
@@ -585,15 +598,19 @@ def _compute(tasks):
     return list(dask.compute(*tasks)) if tasks else []
 
 
-def _summaries(cv, level32, opts, key_data):
+def _summaries(cv, level32, opts, key_data, keep=False):
+    """Per-chunk summaries (and, with ``keep``, the persisted per-chunk region tables)."""
     dask, _ = _dask()
     task = dask.delayed(_summary_task, pure=True)
-    return _compute(
-        [
-            task(b, off, cv.spacing, cv.origin, float(level32), cv.scale, opts, key_data, cid)
-            for cid, (_, off, b) in enumerate(_halo_blocks(cv))
-        ]
-    )
+    tasks = [
+        task(b, off, cv.spacing, cv.origin, float(level32), cv.scale, opts, key_data, cid, keep)
+        for cid, (_, off, b) in enumerate(_halo_blocks(cv))
+    ]
+    if not keep:
+        return _compute(tasks), None
+    kept = dask.persist(*tasks)  # computed once; stays in the scheduler's (workers') memory
+    pick = dask.delayed(operator.getitem, pure=True)
+    return _compute([pick(k, 0) for k in kept]), tuple(pick(k, 1) for k in kept)
 
 
 def isosurface(
@@ -603,6 +620,7 @@ def isosurface(
     weights: str = "continuous",
     regions: str = DEFAULT_REGIONS,
     tiles: int = DEFAULT_TILES,
+    keep: bool = False,
 ) -> ChunkedIsosurface:
     """Scan a ChunkedVolume for the isosurface ``F = level``, chunk by chunk.
 
@@ -610,6 +628,11 @@ def isosurface(
     then nudged exactly as :func:`isojax.isosurface` would nudge it for the
     whole volume in memory). The options are the sampler's (see
     :func:`isojax.sample`); the per-chunk masses are for them.
+
+    ``keep=True`` keeps every chunk's region table in the scheduler's memory
+    (threads: this process; a cluster: the workers), about 300 bytes per
+    boundary cell, so that :func:`sample` runs proposals only instead of
+    reading and scanning the chunks again. The points are the same either way.
 
     >>> import isojax
     >>> cs = isojax.scale.isosurface(isojax.scale.sphere(32, chunks=16), 0.0)
@@ -624,7 +647,7 @@ def isosurface(
     # pilot areas need a key of their own; a fixed one: the table is not random
     key_data = np.asarray(jax.random.key_data(jax.random.key(0x150)), np.uint32)
     c32 = np.float32(c)
-    res = _summaries(cv, c32, opts, key_data)
+    res, tables = _summaries(cv, c32, opts, key_data, keep)
     shift = 0.0
     if any(r["equal"] for r in res):
         lo, hi = min(r["lo"] for r in res), max(r["hi"] for r in res)
@@ -632,7 +655,7 @@ def isosurface(
         for _ in range(60):
             cand = np.float32(c + delta)
             if cand != np.float32(c):
-                res = _summaries(cv, cand, opts, key_data)
+                res, tables = _summaries(cv, cand, opts, key_data, keep)
                 if not any(r["equal"] for r in res):
                     c32 = cand
                     break
@@ -650,6 +673,7 @@ def isosurface(
         area=np.array([r["area"] for r in res], np.float64),
         area_var=np.array([r["var"] for r in res], np.float64),
         options=opts,
+        tables=tables,
     )
 
 
@@ -733,6 +757,7 @@ def sample(
     # acceptance = area / mass (density 1); the pilot area sets the proposal count
     accept = float(np.clip(cs.area.sum() / cs.mass.sum(), 1e-3, 1.0))
     task = dask.delayed(_sample_task, pure=True)
+    kept = dask.delayed(_sample_kept, pure=True)
     pts_l, nrm_l, cid_l = [], [], []
     counts = np.zeros(3, np.int64)
     got, rounds = 0, 0
@@ -750,7 +775,9 @@ def sample(
             total = math.ceil((left + 6.0 * math.sqrt(left) + 64) / accept)
             per = rng.multinomial(total, prob)
         todo = [
-            task(
+            kept(cs.tables[c], key_data, (_SALT_SAMPLE, rounds, c), int(per[c]), normals)
+            if cs.tables is not None
+            else task(
                 blocks[c][2],
                 blocks[c][1],
                 cv.spacing,

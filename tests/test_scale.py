@@ -125,6 +125,15 @@ def test_deterministic_per_key_and_scheduler(key, sphere_cs):
     assert not np.array_equal(a, c)
 
 
+def test_kept_tables_give_the_same_points(key, sphere_cs):
+    kept = scale.isosurface(scale.sphere(32, chunks=11), 0.0, keep=True)
+    assert kept.tables is not None and sphere_cs.tables is None
+    np.testing.assert_array_equal(kept.mass, sphere_cs.mass)
+    a, _ = scale.sample(key, sphere_cs, 5000)
+    b, _ = scale.sample(key, kept, 5000)
+    np.testing.assert_array_equal(a, b)
+
+
 def test_normals(key, sphere_cs):
     pts, nrm, info = scale.sample(key, sphere_cs, 2000, normals=True)
     radial = pts / np.linalg.norm(pts, axis=1, keepdims=True)
@@ -167,7 +176,8 @@ def test_local_cluster_end_to_end(key, sphere_cs, processes):
         ) as cluster,
         distributed.Client(cluster),
     ):
-        cs = scale.isosurface(scale.sphere(32, chunks=11), 0.0)
+        # (with processes, the tables kept on the workers)
+        cs = scale.isosurface(scale.sphere(32, chunks=11), 0.0, keep=processes)
         pts, info = scale.sample(key, cs, 3000)
         est, _ = scale.integrate(key, cs, 50_000)
     np.testing.assert_array_equal(pts, local)  # the scheduler does not change the result
