@@ -6,9 +6,11 @@ coordinates, ``w = f / |n|_1`` the chart integrand (continuous weights). Its
 derivative with respect to a corner value, the level or a parameter of ``f``
 has two parts (docs/gradients.md derives them):
 
-- the *interior* term ``∫_D ∂w/∂θ du dv`` at fixed ``(u, v)``: per-proposal
-  automatic differentiation (reparameterisation, the surface moving along the
-  chart axis), with the proposal rectangle held fixed;
+- the *interior* term ``∫_D ∂w/∂θ du dv`` at fixed ``(u, v)`` (reparameterisation:
+  the surface point moves along the chart axis), with the proposal rectangle
+  held fixed. Per proposal, the chain rule through ``t = -alpha/beta`` reduces it
+  to four partials of ``w f`` (written out for the area, autodiff for ``f``)
+  contracted with the 8 trilinear basis functions;
 - the *crease* term, a line integral over the two curves where the patch meets
   the cell faces normal to the chart axis (``t = 0``: ``alpha = 0``; ``t = 1``:
   ``alpha + beta = 0``), where the domain's boundary moves:
@@ -22,12 +24,12 @@ has two parts (docs/gradients.md derives them):
 The two cells that share a face see the same crease with nearly opposite
 terms; both sample it at the same points (common random numbers: the points are
 a hash of the face's grid position), so the difference, not each side, carries
-the variance. Crease points are stratified. Gradients with respect to the
-corner values are computed per proposal in the forward pass (``(M, 8)`` per
-batch), so the tangent rule of :func:`isojax.integrate` is one contraction and
-its transpose (``jax.grad``) is as cheap. Standard errors come from independent
-batches (batch means), which accounts for every correlation, the shared
-crease points included.
+the variance. Crease points are stratified. The interior proposals are
+:func:`isojax.integrate`'s own, so one pass gives the value and the per-cell
+corner gradients ``(M, 8)``; the tangent rule of ``integrate`` is then one
+contraction, and its transpose (``jax.grad``) is as cheap. Standard errors
+come from independent batches (batch means), which accounts for every
+correlation, the shared crease points included.
 """
 
 from __future__ import annotations
@@ -45,11 +47,13 @@ from .volume import Volume
 
 __all__ = ["Gradient", "integrate_grad"]
 
-# lanes (proposals) per lax.map chunk: per-lane reverse-mode AD keeps a few
-# dozen values alive per lane
+# lanes (proposals) per lax.map chunk: a few dozen values per lane are alive at once
 _LANES_PER_CHUNK = 1 << 16
-# random streams of the gradient estimator (integrate's value uses 8 and 9)
-_S_XI, _S_ETA, _S_CREASE = 10, 11, 12
+# random streams: the interior proposals are integrate's own (streams 8, 9 and
+# the same counters), so that one pass gives the value and its gradient; the
+# crease points have their own stream
+_S_XI, _S_ETA, _S_CREASE = 8, 9, 12
+_REGION_MIX = 0x85EBCA6B  # mixed into the (cell, chart) counter
 
 
 class GradConfig(NamedTuple):
@@ -169,6 +173,8 @@ _CHART = np.array(
         for a in range(3)
     ]
 )  # (3, 2, 2, 2): f[iu, iv, it] per chart
+# local corner k = iu + 2 iv + 4 it of chart a -> the cell's corner index (one-hot)
+_LOCAL_TO_CORNER = np.eye(8, dtype=np.float32)[_CHART.transpose(0, 3, 2, 1).reshape(3, 8)]
 _STEP = np.eye(3, dtype=np.int32)  # grid offset of the t = 1 face of chart a
 
 
@@ -215,7 +221,7 @@ def _interior_lanes(z8, o, s, seeds, cell_uid, cfg):
     n = cfg.batches * cfg.per_region
     lo = jnp.arange(n, dtype=jnp.uint32)[None, :]
     hi = (cell_uid * jnp.uint32(3) + jnp.arange(3, dtype=jnp.uint32)[:, None]) ^ jnp.uint32(
-        0x27D4EB2F
+        _REGION_MIX
     )
     xi = K._unit(K.stream(seeds, _S_XI, lo, hi))
     eta = K._unit(K.stream(seeds, _S_ETA, lo, hi))
@@ -227,8 +233,9 @@ def _interior_lanes(z8, o, s, seeds, cell_uid, cfg):
 def _interior(z8, o, s, seeds, cell_uid, fp, params, cfg, *, grads):
     """Interior term of one cell, per batch.
 
-    ``grads=True``: d/d(corner - level), (B, 8), by per-proposal reverse-mode AD
-    at fixed ``(u, v)``. ``grads=False``: the value (B,), differentiable in params.
+    ``grads=True``: d/d(corner - level) (B, 8) at fixed ``(u, v)``, with the
+    value (B,) and its variance () from the same proposals. ``grads=False``:
+    the value (B,), differentiable in params.
     """
     u, v, hh, oo, area = _interior_lanes(z8, o, s, seeds, cell_uid, cfg)
     al = jnp.einsum("aij,j->ai", _AL, z8)
@@ -244,13 +251,91 @@ def _interior(z8, o, s, seeds, cell_uid, fp, params, cfg, *, grads):
     if not grads:
         h = jax.vmap(jax.vmap(lane, lanes), per_chart)(al, be, u, v, hh, oo, axis, params)
         return jnp.einsum("a,abk->b", area, h.reshape(shape)) / cfg.per_region
-    params = jax.lax.stop_gradient(params)
-    dal, dbe = jax.vmap(jax.vmap(jax.grad(lane, argnums=(0, 1)), lanes), per_chart)(
-        al, be, u, v, hh, oo, axis, params
-    )  # (3, n, 4) each
-    dal = jnp.einsum("a,abki->abi", area, dal.reshape(shape + (4,))) / cfg.per_region
-    dbe = jnp.einsum("a,abki->abi", area, dbe.reshape(shape + (4,))) / cfg.per_region
-    return jnp.einsum("abi,aij->bj", dal, _AL) + jnp.einsum("abi,aij->bj", dbe, _BE)
+    return _interior_grads(al, be, u, v, hh, oo, area, fp, jax.lax.stop_gradient(params), cfg)
+
+
+def _surface_partials(fu, fv, ft, t, u, v, hh, oo, fp, params):
+    """``h = w f`` at the surface point and its partials in ``(F_u, F_v, F_t, t)``.
+
+    All arrays (3, n) (chart, lane); ``hh``, ``oo`` (3, 3). Without ``f`` the
+    partials of ``w = |g|_2 / |g|_1`` (``g`` the world gradient) are written out;
+    with ``f`` they come from reverse-mode AD of this small function per lane.
+    """
+    if isinstance(fp, Integrand) and fp.f is None:
+        gu, gv, gt = fu / hh[:, 0, None], fv / hh[:, 1, None], ft / hh[:, 2, None]
+        n1 = jnp.abs(gu) + jnp.abs(gv) + jnp.abs(gt)
+        good = n1 > 0
+        n1 = jnp.where(good, n1, 1.0)
+        n2 = jnp.sqrt(jnp.where(good, gu * gu + gv * gv + gt * gt, 1.0))
+        a, b = 1.0 / (n2 * n1), n2 / (n1 * n1)
+        parts = [
+            jnp.where(good, (g * a - jnp.sign(g) * b) / hh[:, k, None], 0.0)
+            for k, g in enumerate((gu, gv, gt))
+        ]
+        return jnp.where(good, n2 / n1, 0.0), *parts, jnp.zeros_like(t)
+
+    def one(fu_, fv_, ft_, t_, u_, v_, h_, o_, ax):
+        normal, w, good = _normal_and_weight(ax, fu_, fv_, ft_, h_)
+        point = K._permute_back(ax, o_[0] + h_[0] * u_, o_[1] + h_[1] * v_, o_[2] + h_[2] * t_)
+        val = jnp.asarray(fp(jnp.stack(point), jnp.stack(normal), params), jnp.float32)
+        return jnp.where(good, w * val, 0.0)
+
+    lanes = (0, 0, 0, 0, 0, 0, None, None, None)
+    fn = jax.vmap(jax.vmap(jax.value_and_grad(one, argnums=(0, 1, 2, 3)), lanes), (0,) * 9)
+    h, parts = fn(fu, fv, ft, t, u, v, hh, oo, jnp.arange(3, dtype=jnp.float32))
+    return h, *parts
+
+
+def _interior_grads(al, be, u, v, hh, oo, area, fp, params, cfg):
+    """d(interior term)/d(corner - level) per batch, (B, 8), at fixed ``(u, v)``.
+
+    Also the value per batch (B,) and the variance of the whole estimate ()
+    (as :func:`isojax.integrate`'s: within-region variances), from the same lanes.
+
+    With ``F = sum_j z_j phi_j`` and ``t`` solving ``F = 0`` along the chart,
+    ``dt/dz_j = -phi_j / F_t`` and ``d(F_u, F_v, F_t)/dz_j = grad phi_j +
+    (F_ut, F_vt, 0) dt/dz_j`` (``F_tt = 0``), so each lane's derivative is
+    ``H . grad phi_j + T phi_j`` with ``H`` the partials of ``h`` in the local
+    gradient and ``T = -(h_t + H_u F_ut + H_v F_vt) / F_t``: four numbers per
+    lane, contracted with the 8 trilinear basis functions.
+    """
+
+    def c(x, i):
+        return x[:, i, None]
+
+    alpha = c(al, 0) + c(al, 1) * u + c(al, 2) * v + c(al, 3) * u * v
+    beta = c(be, 0) + c(be, 1) * u + c(be, 2) * v + c(be, 3) * u * v
+    nz = beta != 0
+    bs = jnp.where(nz, beta, 1.0)
+    t = jnp.where(nz, -alpha / bs, 2.0)
+    inside = nz & (t >= 0) & (t < 1)
+    t = jnp.where(inside, t, 0.5)
+    fut, fvt = c(be, 1) + c(be, 3) * v, c(be, 2) + c(be, 3) * u
+    fu = c(al, 1) + c(al, 3) * v + t * fut
+    fv = c(al, 2) + c(al, 3) * u + t * fvt
+    h, hu, hv, ht, htt = _surface_partials(fu, fv, beta, t, u, v, hh, oo, fp, params)
+    h, hu, hv, ht = (jnp.where(inside, x, 0.0) for x in (h, hu, hv, ht))
+    tt = jnp.where(inside, -(htt + hu * fut + hv * fvt) / bs, 0.0)
+    # trilinear basis (and derivatives) along u, v, t: index 0 -> 1 - x, 1 -> x
+    bu, bv, bt = ((1 - x, x) for x in (u, v, t))
+    sign = (-1.0, 1.0)  # derivative of (1 - x, x)
+    terms = []
+    for it in (0, 1):
+        for iv in (0, 1):
+            for iu in (0, 1):
+                terms.append(
+                    (sign[iu] * hu * bv[iv] + sign[iv] * hv * bu[iu]) * bt[it]
+                    + (sign[it] * ht + tt * bt[it]) * bu[iu] * bv[iv]
+                )
+    # batch means, reduced along the minor (lane) axis one corner at a time: XLA on
+    # CPU is ~15x slower reducing a middle axis of a stacked (3, B, per, 8) array
+    shape = (3, cfg.batches, cfg.per_region)
+    d = jnp.stack([x.reshape(shape).mean(axis=-1) for x in terms], axis=-1)  # (3, B, 8)
+    grads = jnp.einsum("abk,akj->bj", d * area[:, None, None], _LOCAL_TO_CORNER)
+    value = jnp.einsum("a,ab->b", area, h.reshape(shape).mean(axis=-1))
+    n = cfg.batches * cfg.per_region
+    var = jnp.sum(area * area * jnp.var(h, axis=-1, ddof=1)) / n
+    return grads, value, var
 
 
 def _crease_interval(fs, d):
@@ -350,8 +435,10 @@ def _crease(z8, o, s, idx, seeds, fp, params, cfg):
     coef = (q1 - q0)[ex] * hh[..., 0] * hh[..., 1] * sigma * jnp.sign(beta) * w * val
     coef = jnp.where(ok, coef / jnp.where(ok, l1, 1.0), 0.0)
     # d(c - f_s)/d(corner j) = -(bilinear weight of face corner j at (u, v))
-    b = jnp.stack([(1 - u) * (1 - v), u * (1 - v), (1 - u) * v, u * v], axis=-1)
-    g = -(coef[..., None] * b).reshape(3, 2, 2, nb, ns, 4).mean(axis=4).sum(axis=2)
+    # batch means along the minor (lane) axis, one face corner at a time (see _interior_grads)
+    b = ((1 - u) * (1 - v), u * (1 - v), (1 - u) * v, u * v)
+    g = [-(coef * bj).reshape(3, 2, 2, nb, ns).mean(axis=-1).sum(axis=2) for bj in b]
+    g = jnp.stack(g, axis=-1)  # (3, 2, B, 4)
     return jnp.einsum("asbj,asjk->bk", g, np.eye(8, dtype=np.float32)[_FACE])
 
 
@@ -387,7 +474,11 @@ def _chunks(cfg, arrays):
 
 
 def corner_grads(seeds, corners, origin, size, level, valid, params, fp, cfg):
-    """Per-batch estimates of d(value)/d(corners): (B, M, 8) (d/d level = -sum)."""
+    """Per-batch estimates of d(value)/d(corners) (B, M, 8) (d/d level = -sum).
+
+    Also the interior value per batch (B,) and its variance (), from the same
+    proposals as :func:`isojax.integrate` when ``cfg.batches == 1``.
+    """
     z = (corners - level).astype(jnp.float32)
     idx = _grid_index(origin, size, valid)
 
@@ -395,18 +486,19 @@ def corner_grads(seeds, corners, origin, size, level, valid, params, fp, cfg):
         uid = ci * jnp.uint32(cfg.chunk) + jnp.arange(cfg.chunk, dtype=jnp.uint32)
 
         def one(z8, o, s, v, i, u):
-            g = _interior(z8, o, s, seeds, u, fp, params, cfg, grads=True)
+            g, val, var = _interior(z8, o, s, seeds, u, fp, params, cfg, grads=True)
             if cfg.crease:
                 g = g + _crease(z8, o, s, i, seeds, fp, params, cfg)
-            return jnp.where(v, g, 0.0)
+            return jnp.where(v, g, 0.0), jnp.where(v, val, 0.0), jnp.where(v, var, 0.0)
 
-        return jax.vmap(one)(zc, oc, sc, vc, ic, uid)
+        g, val, var = jax.vmap(one)(zc, oc, sc, vc, ic, uid)
+        return g, jnp.sum(val, axis=0), jnp.sum(var)
 
     m = corners.shape[0]
     xs = _chunks(cfg, (z, origin.astype(jnp.float32), size.astype(jnp.float32), valid, idx))
-    g = jax.lax.map(lambda x: fn(*x), xs)  # (nchunks, chunk, B, 8)
+    g, val, var = jax.lax.map(lambda x: fn(*x), xs)  # (nchunks, chunk, B, 8), ...
     g = g.reshape((-1,) + g.shape[2:])[:m]
-    return jnp.moveaxis(g, 1, 0)
+    return jnp.moveaxis(g, 1, 0), jnp.sum(val, axis=0), jnp.sum(var)
 
 
 def interior_value(seeds, corners, origin, size, level, valid, params, fp, cfg):
@@ -552,7 +644,7 @@ def _cells_on_grid(origin, size, vol: Volume):
 def _integrate_grad(
     seeds, corners, origin, size, level, valid, cells, allp, *, shape, fp, cfg, with_params
 ):
-    g = corner_grads(seeds, corners, origin, size, level, valid, allp, fp, cfg)  # (B, M, 8)
+    g = corner_grads(seeds, corners, origin, size, level, valid, allp, fp, cfg)[0]  # (B, M, 8)
     nb = cfg.batches
     offs = np.array([(dx, dy, dz) for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
     pos = cells[:, None, :] + jnp.asarray(offs, jnp.int32)[None, :, :]  # (M, 8, 3)

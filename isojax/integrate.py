@@ -18,9 +18,11 @@ Gradients. ``jax.grad``, ``jax.jacfwd``, ``jit`` and ``vmap`` of the value with
 respect to the table's corner values, the level and ``params`` (``f(p, normal,
 params)``, or values ``f`` closes over) use the unbiased estimator of
 :mod:`isojax.gradients` (interior term by reparameterisation plus the crease
-terms where the surface meets cell faces), through a ``jax.custom_jvp`` whose
-tangent rule draws its own samples. The pathwise derivative of the estimator
-above would miss the crease terms (docs/gradients.md).
+terms where the surface meets cell faces), through a ``jax.custom_jvp``. Its
+rule reuses the value's proposals for the interior term (one pass gives both;
+with ``regions="face"`` the value is computed separately) and adds crease
+samples. The pathwise derivative of the estimator above would miss the crease
+terms (docs/gradients.md).
 """
 
 from __future__ import annotations
@@ -93,8 +95,8 @@ def integrate(
     -----
     The value is differentiable (``jax.grad``, ``jax.jacfwd``, under ``jit`` and
     ``vmap``) with respect to ``surf.corners``, ``surf.level`` and ``params``,
-    through an unbiased gradient estimator with its own ``n`` interior
-    proposals and crease samples (:mod:`isojax.gradients`; use
+    through an unbiased gradient estimator on the same ``n`` proposals plus
+    crease samples (:mod:`isojax.gradients`; use
     :func:`isojax.integrate_grad` for standard errors). It needs
     ``weights="continuous"`` (the step weights jump inside the surface); it is
     first order only (``jax.hessian`` is not supported), and ``surf.origin``
@@ -216,7 +218,6 @@ def _dense(t, like):
 def _core_jvp(st, primals, tangents):
     seeds, corners, origin, size, level, valid, overflow, params = primals
     _, dc, _, _, dl, _, _, dp = tangents
-    value, var = _core(st, *primals)
     if st.weights != "continuous":
         raise ValueError(
             "gradients of integrate need weights='continuous': the step weights "
@@ -224,10 +225,17 @@ def _core_jvp(st, primals, tangents):
         )
     fp = G.Integrand(None, False) if st.f is None else st.f
     tan = jnp.zeros((), jnp.float32)
-    if not (_is_zero(dc) and _is_zero(dl)):
-        g = G.corner_grads(seeds, corners, origin, size, level, valid, params, fp, st.grad)[0]
+    if _is_zero(dc) and _is_zero(dl):
+        value, var = _forward(st, seeds, corners, origin, size, level, valid, params)
+    else:
+        args = (seeds, corners, origin, size, level, valid, params, fp, st.grad)
+        g, val, var = G.corner_grads(*args)
         dz = _dense(dc, corners) - _dense(dl, level)
-        tan = tan + jnp.sum(g * dz)
+        tan = tan + jnp.sum(g[0] * dz)
+        if st.regions == "bbox":  # the gradient's proposals are the value's: one pass
+            value = val[0]
+        else:
+            value, var = _forward(st, seeds, corners, origin, size, level, valid, params)
     if params != () and not _is_zero(dp):
         dp = jax.tree_util.tree_map(lambda t, p: _dense(t, p), dp, params, is_leaf=_sz)
         _, dv = jax.jvp(
@@ -238,6 +246,7 @@ def _core_jvp(st, primals, tangents):
             (dp,),
         )
         tan = tan + dv
+    value = jnp.where(overflow, jnp.nan, value)
     tan = jnp.where(overflow, jnp.nan, tan)
     return (value, var), (tan, jnp.zeros_like(var))
 
@@ -269,9 +278,9 @@ def _forward(st, seeds, corners, origin, size, level, valid, params):
         nr = rows.shape[0]
         rid = ci * jnp.uint32(nr) + jnp.arange(nr, dtype=jnp.uint32)
         lo = jnp.broadcast_to(jnp.arange(per_region, dtype=jnp.uint32), (nr, per_region))
-        hi = jnp.broadcast_to(rid[:, None] ^ jnp.uint32(0x85EBCA6B), (nr, per_region))
-        xi = K._unit(K.stream(seeds, 8, lo, hi))
-        eta = K._unit(K.stream(seeds, 9, lo, hi))
+        hi = jnp.broadcast_to(rid[:, None] ^ jnp.uint32(G._REGION_MIX), (nr, per_region))
+        xi = K._unit(K.stream(seeds, G._S_XI, lo, hi))
+        eta = K._unit(K.stream(seeds, G._S_ETA, lo, hi))
         cols = [rows[:, i, None] for i in range(K.ROW)]
         point, normal, inside, w = K.evaluate(cols, xi, eta, weights)
         h = w
