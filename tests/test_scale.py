@@ -1,5 +1,6 @@
 """Chunked (Dask) volumes and multi-core sampling: exact across chunks, one result per key."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -24,10 +25,19 @@ def sphere_cs():
 
 
 @pytest.fixture(scope="module")
-def chunk_areas(sphere_cs):
-    """Reference per-chunk areas: the stratified estimator with many proposals."""
-    est, per = scale.integrate(jax.random.key(99), sphere_cs, 2_000_000)
-    return per
+def chunk_areas():
+    """Reference per-chunk areas, independent of isojax.scale: the in-memory table's
+    cells grouped by the chunk (11 voxels per axis) holding their lowest corner,
+    each group integrated by isojax.integrate with many proposals (~0.2 % error)."""
+    vol = isojax.examples.sphere(32)
+    surf = isojax.isosurface(vol, 0.0)
+    ijk = np.round((np.asarray(surf.origin) - vol.origin) / vol.spacing).astype(int)
+    owner = (ijk // 11) @ np.array([9, 3, 1])
+    areas = np.zeros(27)
+    for c in range(27):
+        part = dataclasses.replace(surf, valid=jax.numpy.asarray(owner == c))
+        areas[c] = float(isojax.integrate(jax.random.key(c), part, 3 * surf.num_cells * 64).value)
+    return areas
 
 
 def _owned_cells(cv, level):
