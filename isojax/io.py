@@ -339,6 +339,8 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
     Volume
         Values ``(nx, ny, nz)`` in the file's dtype (native byte order). A 4-D
         array with a leading or trailing axis of length 1 is squeezed to 3-D.
+        A zarr store gives an :class:`isojax.scale.ChunkedVolume` instead (use
+        the functions of :mod:`isojax.scale`, or ``.to_volume()`` if it fits).
 
     Raises
     ------
