@@ -30,6 +30,8 @@ __all__ = [
     "triangle_quality",
 ]
 
+# distance queries use at most this many of a mesh's vertices (a random subset beyond)
+_MAX_VERTEX_POINTS = 500_000
 # fine cells along a brick's edge: a brick holds (_BRICK_FINE_CELLS + 1)^3 fine nodes at most,
 # and skimage's float32 vertex coordinates (local to the brick, < 2^7) keep ~1e-5 of a fine cell
 _BRICK_FINE_CELLS = 64
@@ -622,7 +624,10 @@ def point_mesh_distance(points, mesh, *, cell: float | None = None) -> np.ndarra
 
 
 def _surface_points(v, f, n, rng):
-    """The vertices plus n area-uniform random points on the triangles."""
+    """The vertices (a random ``_MAX_VERTEX_POINTS`` of them if there are more) plus n
+    area-uniform random points on the triangles."""
+    if v.shape[0] > _MAX_VERTEX_POINTS:
+        v = v[rng.choice(v.shape[0], _MAX_VERTEX_POINTS, replace=False)]
     if n == 0:
         return v
     tri = v[f]
@@ -665,8 +670,8 @@ def mesh_quality(mesh, reference=None, *, samples: int = 200_000, seed=0) -> dic
     reference : trimesh.Trimesh, optional
         E.g. :func:`marching_cubes` of the same isosurface at ``refine=4``.
     samples : int
-        Area-uniform random points drawn on *each* mesh, besides its vertices, for the
-        distances.
+        Area-uniform random points drawn on *each* mesh, besides its vertices (a random
+        500,000 of them on larger meshes, e.g. a fine reference), for the distances.
     seed : int or jax.random key
         Seeds the numpy Generator of those points.
 
