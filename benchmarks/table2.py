@@ -30,7 +30,7 @@ angle below 30 deg, % of vertices of valence 5-7, plus the topology counts.
 
 Usage::
 
-    python benchmarks/table2.py                # headsq, bunny (full), pelvis; meshes at 512
+    python benchmarks/table2.py                # headsq, bunny (half), pelvis; meshes at 512
     python benchmarks/table2.py --quick        # headsq; meshes at 128 (a few minutes)
     python benchmarks/table2.py --inputs headsq genus3 --res 256 --out /tmp/t2
 
@@ -60,8 +60,8 @@ HERE = Path(__file__).resolve().parent
 CT = {
     # name -> (file under DATA, level)
     "headsq": ("headsq.nrrd", 500.0),
-    "bunny": ("bunny_ct_full.nrrd", 1000.0),
-    "bunny_half": ("bunny_ct_half.nrrd", 1000.0),
+    "bunny": ("bunny_ct_half.nrrd", 1000.0),
+    "bunny_full": ("bunny_ct_full.nrrd", 1000.0),
     "pelvis": ("vhf_pelvis.nrrd", 200.0),
 }
 MESHES = {

@@ -57,6 +57,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -682,12 +683,13 @@ def curvature_radius(
 
 def _graded(rad, lin, vol, grade):
     """Lower ``rad`` (at grid vertices ``lin``, sorted) until ``r_i <= r_j + grade d_ij``
-    for every pair of 26-neighbours in the set (d in the normalised unit); converges in at
-    most (max - min) / (grade * h) sweeps."""
+    for every pair of 26-neighbours in the set (d in the normalised unit): the largest
+    such field below ``rad`` (a shortest-path problem; Gauss-Seidel sweeps, forward and
+    backward, in numba, until nothing changes)."""
     shape = np.asarray(vol.values.shape)
     sp = np.asarray(vol.spacing, np.float64) / vol.scale
     ijk = np.stack(np.unravel_index(lin, tuple(shape)), axis=1)
-    pairs = []
+    src, dst, step = [], [], []
     for d in itertools.product((-1, 0, 1), repeat=3):
         if d == (0, 0, 0):
             continue
@@ -696,16 +698,31 @@ def _graded(rad, lin, vol, grade):
         ql = np.ravel_multi_index(tuple(np.clip(q, 0, shape - 1).T), tuple(shape))
         j = np.minimum(np.searchsorted(lin, ql), lin.size - 1)
         hit = inb & (lin[j] == ql)
-        i = np.flatnonzero(hit)
-        pairs.append((i, j[hit], grade * float(np.linalg.norm(np.asarray(d) * sp))))
-    rad = rad.copy()
-    while True:
-        new = rad.copy()
-        for i, j, step in pairs:
-            np.minimum.at(new, i, rad[j] + step)
-        if np.array_equal(new, rad):
-            return rad
-        rad = new
+        src.append(np.flatnonzero(hit))
+        dst.append(j[hit])
+        step.append(np.full(int(hit.sum()), grade * float(np.linalg.norm(np.asarray(d) * sp))))
+    src, dst, step = np.concatenate(src), np.concatenate(dst), np.concatenate(step)
+    order = np.argsort(src, kind="stable")
+    return _relax(np.array(rad, np.float64), src[order], dst[order], step[order])
+
+
+@numba.njit(cache=True, nogil=True)
+def _relax(rad, src, dst, step):
+    n = src.size
+    changed = True
+    while changed:
+        changed = False
+        for k in range(n):  # forward
+            v = rad[dst[k]] + step[k]
+            if v < rad[src[k]]:
+                rad[src[k]] = v
+                changed = True
+        for k in range(n - 1, -1, -1):  # backward
+            v = rad[dst[k]] + step[k]
+            if v < rad[src[k]]:
+                rad[src[k]] = v
+                changed = True
+    return rad
 
 
 # ----------------------------------------------------------------------------- public API
