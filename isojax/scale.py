@@ -66,9 +66,11 @@ from .integrate import integrate as _integrate_cells
 from .sampling import (
     DEFAULT_REGIONS,
     DEFAULT_TILES,
+    _check_density,
     _check_key,
     _check_n,
     _check_options,
+    _check_phi,
     _rng_from_key,
     _sample,
     region_table,
@@ -504,7 +506,7 @@ def _integrate_task(block, offset, spacing, origin, level32, scale, key_data, ci
     return value, var, used
 
 
-def _proposals(table, seeds, count: int, normals: bool):
+def _proposals(table, seeds, count: int, normals: bool, density=None):
     """Exactly ``count`` proposals 0..count-1 of a region table: accepted points, counts."""
     batch = _PILOT if count <= _BATCH else _BATCH  # two compiled shapes for all chunks
     pts_l, nrm_l = [], []
@@ -515,10 +517,12 @@ def _proposals(table, seeds, count: int, normals: bool):
         )
         region = K.pick_regions(table.prob, table.alias, slot, coin, log2_slots=table.log2_slots)
         row = K.gather_rows(table.cols, region)
-        pts, nrm, codes, _ = K.evaluate_batch(
-            row, region, xi, eta, u, weights=table.weights, density=None, normals=normals
+        pts, nrm, codes, phi = K.evaluate_batch(
+            row, region, xi, eta, u, weights=table.weights, density=density, normals=normals
         )
-        codes = K.to_numpy(codes)[: min(batch, count - start)]
+        codes = K.to_numpy(codes)
+        _check_phi(phi, codes)
+        codes = codes[: min(batch, count - start)]
         idx = np.flatnonzero(codes == 2)
         counts += np.bincount(codes, minlength=3)
         pts_l.append(K.to_numpy(pts)[idx])
@@ -529,14 +533,16 @@ def _proposals(table, seeds, count: int, normals: bool):
     return pts, nrm, counts
 
 
-def _sample_task(block, offset, spacing, origin, level32, scale, opts, key_data, salts, count, nrm):
+def _sample_task(
+    block, offset, spacing, origin, level32, scale, opts, key_data, salts, count, nrm, density
+):
     surf = _chunk_surface(block, offset, spacing, origin, level32, scale)
-    return _sample_kept(region_table(surf, **opts), key_data, salts, count, nrm)
+    return _sample_kept(region_table(surf, **opts), key_data, salts, count, nrm, density)
 
 
-def _sample_kept(table, key_data, salts, count, nrm):
+def _sample_kept(table, key_data, salts, count, nrm, density=None):
     seeds = K.seeds_from_key(_key_of(key_data, *salts))
-    return _proposals(table, seeds, int(count), nrm)
+    return _proposals(table, seeds, int(count), nrm, density)
 
 
 # ----------------------------------------------------------------------------- isosurface
@@ -717,6 +723,7 @@ def sample(
     cs: ChunkedIsosurface,
     n: int,
     *,
+    density: Callable | None = None,
     normals: bool = False,
     _split: str = "proposals",
 ):
@@ -727,7 +734,9 @@ def sample(
     scheduler in effect. The result is a deterministic function of the key and
     the chunk grid (not of the scheduler, the number of workers or the order in
     which chunks finish); another chunk grid gives other points from the same
-    distribution.
+    distribution. ``density(p)`` in [0, 1] of one world point, as in
+    :func:`isojax.sample` (jittable; picklable for a cluster), makes the points
+    follow it (rejected proposals then cost more rounds, never bias).
 
     Returns
     -------
@@ -745,6 +754,7 @@ def sample(
     key = _check_key(key)
     _check_csurf(cs)
     n = _check_n(n)
+    density = _check_density(density)
     if cs.is_empty or cs.mass.sum() <= 0:
         raise EmptySurfaceError(
             f"the isosurface F = {cs.level:g} has no boundary cells: nothing to sample"
@@ -775,7 +785,7 @@ def sample(
             total = math.ceil((left + 6.0 * math.sqrt(left) + 64) / accept)
             per = rng.multinomial(total, prob)
         todo = [
-            kept(cs.tables[c], key_data, (_SALT_SAMPLE, rounds, c), int(per[c]), normals)
+            kept(cs.tables[c], key_data, (_SALT_SAMPLE, rounds, c), int(per[c]), normals, density)
             if cs.tables is not None
             else task(
                 blocks[c][2],
@@ -789,6 +799,7 @@ def sample(
                 (_SALT_SAMPLE, rounds, c),
                 int(per[c]),
                 normals,
+                density,
             )
             for c in np.flatnonzero(per)
         ]
@@ -807,6 +818,11 @@ def sample(
         accept = float(np.clip(counts[2] / max(counts.sum(), 1), 1e-3, 1.0))
         if _split == "points":
             break
+        if got == 0 and rounds >= 8:
+            raise ValueError(
+                f"no point was accepted in {int(counts.sum())} proposals: the density is "
+                "(almost) zero on the whole surface"
+            )
     pts = np.concatenate(pts_l)
     cid = np.concatenate(cid_l)
     # a uniformly random n-subset, in random order: i.i.d. given the accepted count

@@ -272,3 +272,22 @@ def test_docstring_examples():
 
     result = doctest.testmod(scale, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def _linear_in_z(p):
+    return 0.5 + 1.2 * p[2]  # in [0, 1] on the sphere of radius 0.4 (and a little beyond)
+
+
+def test_density_guided(key, sphere_cs):
+    # density 0.5 + 1.2 z on the sphere: z has density (0.5 + 1.2 z) / 0.4 on [-0.4, 0.4]
+    pts, info = scale.sample(key, sphere_cs, 20_000, density=_linear_in_z)
+    z = pts[:, 2]
+
+    def cdf(t):
+        t = np.clip(t, -0.4, 0.4) + 0.4
+        return (0.5 * t + 0.6 * (t * t - 0.8 * t)) / 0.4
+
+    assert stats.kstest(z, cdf).pvalue > P_MIN
+    assert stats.kstest(z, stats.uniform(-0.4, 0.8).cdf).pvalue < 1e-6  # control: not uniform
+    with pytest.raises(ValueError, match="outside"):
+        scale.sample(key, sphere_cs, 100, density=lambda p: 2.0 + p[0])
