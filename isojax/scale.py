@@ -328,7 +328,9 @@ def open_zarr(path, *, spacing=None, key: str | None = None) -> ChunkedVolume:
         name = key if key is not None else ("values" if "values" in names else None)
         if name is None and len(names) == 1:
             name = names[0]
-        if name is None or name not in names:
+        if key is not None and key not in names:
+            raise ValueError(f"{path}: no array named {key!r}; the group holds {names}")
+        if name is None:
             raise ValueError(f"{path}: name the array with key=...; the group holds {names}")
         node = node[name]
     elif key is not None:
