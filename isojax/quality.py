@@ -626,22 +626,23 @@ def point_mesh_distance(points, mesh, *, cell: float | None = None) -> np.ndarra
 def _surface_points(v, f, n, rng):
     """The vertices (a random ``_MAX_VERTEX_POINTS`` of them if there are more) plus n
     area-uniform random points on the triangles."""
+    verts = v
     if v.shape[0] > _MAX_VERTEX_POINTS:
-        v = v[rng.choice(v.shape[0], _MAX_VERTEX_POINTS, replace=False)]
+        verts = v[rng.choice(v.shape[0], _MAX_VERTEX_POINTS, replace=False)]
     if n == 0:
-        return v
+        return verts
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     cum = np.cumsum(area)
     if cum[-1] <= 0:
-        return v
+        return verts
     pick = np.minimum(np.searchsorted(cum, rng.random(n) * cum[-1], side="right"), f.shape[0] - 1)
     u, w = rng.random(n), rng.random(n)
     su = np.sqrt(u)
     b0, b1, b2 = 1 - su, su * (1 - w), su * w
     t = tri[pick]
     pts = b0[:, None] * t[:, 0] + b1[:, None] * t[:, 1] + b2[:, None] * t[:, 2]
-    return np.concatenate([v, pts])
+    return np.concatenate([verts, pts])
 
 
 def _rng(seed):

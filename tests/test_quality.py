@@ -151,6 +151,29 @@ def test_hausdorff_and_rms_of_offset_planes():
     assert q0["hausdorff"] == pytest.approx(0.0, abs=1e-12)
 
 
+def test_large_meshes_use_a_subset_of_their_vertices(monkeypatch):
+    """Beyond _MAX_VERTEX_POINTS vertices a random subset is queried (same answer here:
+    the offset planes are at one distance everywhere)."""
+    from isojax import quality
+
+    monkeypatch.setattr(quality, "_MAX_VERTEX_POINTS", 50)
+    g = np.linspace(0, 1, 21)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    idx = np.arange(x.size).reshape(21, 21)
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+        idx[:-1, 1:].ravel(),
+    )
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    sq = trimesh.Trimesh(v, f, process=False)
+    up = trimesh.Trimesh(v + [0, 0, 0.05], f, process=False)
+    q = isojax.mesh_quality(sq, reference=up, samples=100)
+    assert q["hausdorff"] == pytest.approx(100 * 0.05 / np.sqrt(2), rel=1e-9)
+
+
 def test_hausdorff_sees_a_missing_part():
     """Directional distances are not symmetric: a mesh missing half the reference is close to
     the reference (ab) but the reference is far from it (ba)."""
