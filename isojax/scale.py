@@ -767,7 +767,9 @@ def sample(
     blocks = _halo_blocks(cv)
     prob = cs.mass / cs.mass.sum()
     # acceptance = area / mass (density 1); the pilot area sets the proposal count
-    accept = float(np.clip(cs.area.sum() / cs.mass.sum(), 1e-3, 1.0))
+    # (floored: a pilot that saw next to nothing must not ask for 1000 n proposals;
+    # the next round uses the acceptance actually seen)
+    accept = float(np.clip(cs.area.sum() / cs.mass.sum(), 0.05, 1.0))
     task = dask.delayed(_sample_task, pure=True)
     kept = dask.delayed(_sample_kept, pure=True)
     pts_l, nrm_l, cid_l = [], [], []
