@@ -370,7 +370,18 @@ def sample(
 
 
 def _sample(
-    key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, normals, *,
+    key,
+    surf,
+    n,
+    density,
+    mode,
+    weights,
+    regions,
+    tiles,
+    batch_size,
+    progress,
+    normals,
+    *,
     sharding=None,
 ):
     key = _check_key(key)
