@@ -140,7 +140,8 @@ def stderr_table(size, ns):
     return [stderr_row(vol, n) for n in ns]
 
 
-def accuracy_table(sizes, n, n_fd, delta=0.05):
+def accuracy_table(sizes, n32, n_fd, delta=0.05):
+    """``n = n32 (size / 32)^2``: about the same proposals per boundary cell."""
     import jax
 
     import isojax
@@ -149,6 +150,7 @@ def accuracy_table(sizes, n, n_fd, delta=0.05):
     for size in sizes:
         vol = isojax.examples.sphere(size, radius=R)
         t0 = time.perf_counter()
+        n = n32 * (size // 32) ** 2
         _, g = isojax.integrate_grad(jax.random.key(0), vol, 0.0, n)
         t = time.perf_counter() - t0
         a = [
@@ -161,6 +163,7 @@ def accuracy_table(sizes, n, n_fd, delta=0.05):
         rows.append(
             {
                 "size": size,
+                "n": n,
                 "level": float(g.level),
                 "level_se": float(g.level_stderr),
                 "fd": fd,
@@ -214,12 +217,14 @@ def main(argv=None):
         )
 
     sizes = [32, 64] if a.quick else [32, 64, 128]
-    out["accuracy"] = accuracy_table(sizes, 1_000_000 if a.quick else 4_000_000, 4_000_000)
-    print("\n## d(area)/d(level) vs central FD (level +-0.05) and 8 pi R")
-    print(f"{'size':>5} {'dA/dc':>8} {'se':>7} {'FD':>8} {'FD se':>7} {'z':>6} {'vs 8piR':>8}")
+    n32, n_fd = (1_000_000, 4_000_000) if a.quick else (4_000_000, 16_000_000)
+    out["accuracy"] = accuracy_table(sizes, n32, n_fd)
+    print(f"\n## d(area)/d(level) vs central FD (level +-0.05, n = {n_fd}) and 8 pi R")
+    head = ("size", 5), ("n", 9), ("dA/dc", 8), ("se", 7), ("FD", 8), ("FD se", 7), ("z", 6)
+    print(" ".join(f"{h:>{w}}" for h, w in head) + f" {'vs 8piR':>8}")
     for r in out["accuracy"]:
         print(
-            f"{r['size']:>5} {r['level']:>8.4f} {r['level_se']:>7.4f} {r['fd']:>8.4f} "
+            f"{r['size']:>5} {r['n']:>9} {r['level']:>8.4f} {r['level_se']:>7.4f} {r['fd']:>8.4f} "
             f"{r['fd_se']:>7.4f} {r['z_vs_fd']:>6.2f} {100 * r['rel_err_vs_8piR']:>7.3f}%"
         )
     out["load_after"] = loadavg()

@@ -316,6 +316,9 @@ def _interior_grads(al, be, u, v, hh, oo, area, fp, params, cfg):
     h, hu, hv, ht, htt = _surface_partials(fu, fv, beta, t, u, v, hh, oo, fp, params)
     h, hu, hv, ht = (jnp.where(inside, x, 0.0) for x in (h, hu, hv, ht))
     tt = jnp.where(inside, -(htt + hu * fut + hv * fvt) / bs, 0.0)
+    # materialise the per-lane numbers: XLA on CPU would otherwise fuse (and repeat)
+    # the whole lane, hashes included, into each of the 8 corner sums below
+    h, hu, hv, ht, tt, u, v, t = jax.lax.optimization_barrier((h, hu, hv, ht, tt, u, v, t))
     # trilinear basis (and derivatives) along u, v, t: index 0 -> 1 - x, 1 -> x
     bu, bv, bt = ((1 - x, x) for x in (u, v, t))
     sign = (-1.0, 1.0)  # derivative of (1 - x, x)

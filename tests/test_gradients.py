@@ -373,7 +373,10 @@ def test_plane_matches_closed_form(key):
     assert abs(float(est.value) - area) < 3 * float(est.stderr) + 1e-6
     assert abs(float(g.level) - d_c) < 3 * float(g.level_stderr), (float(g.level), d_c)
     # d/dg = sum_i dA/dv_i x_i, from jax.grad over 8 keys (t-test, 7 dof: 4 se)
+    before = batched_grad._cache_size()
     dv, dc = batched_grad(jnp.asarray(values), jnp.float32(c), jax.random.split(key, 8))
+    if before:  # compiled by test_jit_and_vmap_compose: new values and level, no retrace
+        assert batched_grad._cache_size() == before
     dg = np.einsum("kijl,ijld->kd", np.asarray(dv), x)
     mean, se = dg.mean(axis=0), dg.std(axis=0, ddof=1) / np.sqrt(len(dg))
     assert np.all(np.abs(mean - d_g) < 4 * se), (mean, d_g, se)
