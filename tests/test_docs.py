@@ -11,6 +11,11 @@ MODULES = [
     "isojax.sampling",
     "isojax.integrate",
     "isojax.examples",
+    "isojax.gradients",
+    "isojax.poisson",
+    "isojax.delaunay",
+    "isojax.quality",
+    "isojax.sdf",
 ]
 
 
