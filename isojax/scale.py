@@ -568,7 +568,8 @@ class ChunkedIsosurface:
     mass, area, area_var : (C,) float arrays, world units²
     options : dict, the sampler options the masses belong to
     tables : per chunk, its region table kept in the scheduler's memory (a
-        persisted ``dask.delayed``; ``keep=True``), or None: rebuilt per call
+        persisted ``dask.delayed``; ``keep=True``; used by :func:`sample`), or None:
+        rebuilt per call
     """
 
     volume: ChunkedVolume
