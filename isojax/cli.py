@@ -292,6 +292,12 @@ def _load_surface(args):
     if not math.isfinite(level):
         raise CLIError(f"--level must be a finite number, got {level}")
     vol = isojax.load(args.volume, spacing=args.spacing)
+    if not isinstance(vol, isojax.Volume):  # a zarr store: chunked, possibly larger than memory
+        raise CLIError(
+            f"{args.volume} is a chunked (zarr) volume; the command line works on volumes in "
+            "memory: use isojax.scale (sample, integrate, poisson_disk) from Python, see "
+            "docs/scale.md"
+        )
     surf = isojax.isosurface(vol, level)
     if surf.is_empty:
         lo, hi = vol.value_range()

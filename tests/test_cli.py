@@ -230,6 +230,15 @@ def test_mesh_and_quality_errors(tmp_path, capsys):
     assert code == 2 and "--reference" in err
 
 
+def test_chunked_volume_is_refused_clearly(tmp_path, capsys):
+    scale = pytest.importorskip("isojax.scale")
+    pytest.importorskip("zarr")
+    store = tmp_path / "v.zarr"
+    scale.save_zarr(store, isojax.examples.sphere(16), chunks=8)
+    code, _, err = run(capsys, "area", store, "--level", 0)
+    assert code == 2 and "chunked (zarr) volume" in err and "Traceback" not in err
+
+
 def test_examples(capsys):
     code, out, _ = run(capsys, "examples")
     assert code == 0
