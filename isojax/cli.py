@@ -339,12 +339,12 @@ def _compile_density(expr: str):
     return density
 
 
-def _output_format(path: str) -> str:
+def _output_format(path: str, formats=OUTPUT_FORMATS, what: str = "output") -> str:
     suffix = Path(path).suffix.lower()
-    if suffix not in OUTPUT_FORMATS:
+    if suffix not in formats:
         raise CLIError(
-            f"unknown output format {suffix or '(no suffix)'!r} of {path!r}: use one of "
-            f"{', '.join(OUTPUT_FORMATS)}"
+            f"unknown {what} format {suffix or '(no suffix)'!r} of {path!r}: use one of "
+            f"{', '.join(formats)}"
         )
     parent = Path(path).expanduser().parent
     if not parent.is_dir():
@@ -533,25 +533,12 @@ def _cmd_poisson(args) -> int:
     return 0
 
 
-def _mesh_format(path: str) -> str:
-    suffix = Path(path).suffix.lower()
-    if suffix not in MESH_FORMATS:
-        raise CLIError(
-            f"unknown mesh format {suffix or '(no suffix)'!r} of {path!r}: use one of "
-            f"{', '.join(MESH_FORMATS)}"
-        )
-    parent = Path(path).expanduser().parent
-    if not parent.is_dir():
-        raise CLIError(f"output directory does not exist: {str(parent)!r}")
-    return suffix
-
-
 def _cmd_mesh(args) -> int:
     import jax
 
     import isojax
 
-    fmt = _mesh_format(args.output)  # before any work
+    fmt = _output_format(args.output, MESH_FORMATS, "mesh")  # before any work
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
