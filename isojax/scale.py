@@ -76,7 +76,7 @@ from .sampling import (
     region_table,
 )
 from .surface import EmptySurfaceError, Isosurface
-from .volume import Volume, _as_triple
+from .volume import Volume, _as_triple, _Grid
 
 __all__ = [
     "ChunkedVolume",
@@ -118,7 +118,7 @@ def _dask():
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ChunkedVolume:
+class ChunkedVolume(_Grid):
     """A volume stored in chunks: a 3-D ``dask.array`` plus spacing and origin.
 
     ``values[i, j, k]`` is the field at ``origin + (i, j, k) * spacing`` (as in
@@ -155,10 +155,6 @@ class ChunkedVolume:
         object.__setattr__(self, "origin", _as_triple("origin", self.origin, positive=False))
 
     @property
-    def shape(self) -> tuple[int, int, int]:
-        return tuple(int(s) for s in self.values.shape)
-
-    @property
     def chunks(self) -> tuple:
         """Chunk sizes per axis, as in ``dask.array.Array.chunks``."""
         return self.values.chunks
@@ -171,25 +167,6 @@ class ChunkedVolume:
     @property
     def num_chunks(self) -> int:
         return int(np.prod(self.grid))
-
-    @property
-    def extent(self) -> np.ndarray:
-        return (np.asarray(self.shape) - 1) * self.spacing
-
-    @property
-    def bounds(self) -> np.ndarray:
-        return np.stack([self.origin, self.origin + self.extent])
-
-    @property
-    def scale(self) -> float:
-        """Longest bounding-box edge in world units: one normalised unit."""
-        return float(self.extent.max())
-
-    def to_unit(self, points) -> np.ndarray:
-        return (np.asarray(points, dtype=np.float64) - self.origin) / self.scale
-
-    def to_world(self, points) -> np.ndarray:
-        return np.asarray(points, dtype=np.float64) * self.scale + self.origin
 
     def to_volume(self) -> Volume:
         """Read the whole volume into memory (only for volumes that fit)."""

@@ -74,35 +74,9 @@ def _check_values(values):
     return arr
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Volume:
-    """Samples of a scalar field on a regular, axis-aligned grid.
-
-    Parameters
-    ----------
-    values : (nx, ny, nz) array of integers or floats
-        ``values[i, j, k]`` is the field at ``origin + (i, j, k) * spacing``.
-        NaN or inf are rejected.
-    spacing : 3 positive floats, or one
-        Voxel size along x, y, z in world units (e.g. mm). Anisotropic spacing is
-        handled exactly.
-    origin : 3 floats
-        World position of sample ``(0, 0, 0)``.
-
-    >>> import numpy as np, isojax
-    >>> vol = isojax.Volume(np.zeros((5, 4, 3)), spacing=(1.0, 2.0, 0.5))
-    >>> vol.extent.tolist(), vol.scale
-    ([4.0, 6.0, 1.0], 6.0)
-    """
-
-    values: np.ndarray
-    spacing: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
-    origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-
-    def __post_init__(self):
-        object.__setattr__(self, "values", _check_values(self.values))
-        object.__setattr__(self, "spacing", _as_triple("spacing", self.spacing, positive=True))
-        object.__setattr__(self, "origin", _as_triple("origin", self.origin, positive=False))
+class _Grid:
+    """Geometry of a regular grid with ``shape``, ``spacing`` and ``origin`` (shared by
+    :class:`Volume` and :class:`isojax.scale.ChunkedVolume`)."""
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -130,6 +104,37 @@ class Volume:
     def to_world(self, points) -> np.ndarray:
         """Normalised points ``(..., 3)`` back to world coordinates."""
         return np.asarray(points, dtype=np.float64) * self.scale + self.origin
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Volume(_Grid):
+    """Samples of a scalar field on a regular, axis-aligned grid.
+
+    Parameters
+    ----------
+    values : (nx, ny, nz) array of integers or floats
+        ``values[i, j, k]`` is the field at ``origin + (i, j, k) * spacing``.
+        NaN or inf are rejected.
+    spacing : 3 positive floats, or one
+        Voxel size along x, y, z in world units (e.g. mm). Anisotropic spacing is
+        handled exactly.
+    origin : 3 floats
+        World position of sample ``(0, 0, 0)``.
+
+    >>> import numpy as np, isojax
+    >>> vol = isojax.Volume(np.zeros((5, 4, 3)), spacing=(1.0, 2.0, 0.5))
+    >>> vol.extent.tolist(), vol.scale
+    ([4.0, 6.0, 1.0], 6.0)
+    """
+
+    values: np.ndarray
+    spacing: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
+    origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        object.__setattr__(self, "values", _check_values(self.values))
+        object.__setattr__(self, "spacing", _as_triple("spacing", self.spacing, positive=True))
+        object.__setattr__(self, "origin", _as_triple("origin", self.origin, positive=False))
 
     def normalized(self) -> Volume:
         """The same field with origin 0 and the longest bounding-box edge 1."""
