@@ -106,6 +106,14 @@ def _build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
 
+    def add_adaptive_args(p):
+        p.add_argument(
+            "--adaptive",
+            action="store_true",
+            help="radii from the surface curvature, in [R, LAM * R] (isojax.curvature_radius)",
+        )
+        p.add_argument("--lam", type=float, default=8.0, metavar="LAM", help="max/min radius (8)")
+
     ps = sub.add_parser("sample", help="draw random points (with normals) on the isosurface")
     add_volume_args(ps)
     ps.add_argument("-n", type=_count, required=True, metavar="N", help="number of points")
@@ -161,12 +169,7 @@ def _build_parser() -> argparse.ArgumentParser:
     size.add_argument(
         "--count", type=_count, metavar="N", help="search the radius that gives N points (1 %%)"
     )
-    pp.add_argument(
-        "--adaptive",
-        action="store_true",
-        help="radii from the surface curvature, in [R, LAM * R] (isojax.curvature_radius)",
-    )
-    pp.add_argument("--lam", type=float, default=8.0, metavar="LAM", help="max/min radius (8)")
+    add_adaptive_args(pp)
     pp.add_argument(
         "-o",
         "--output",
@@ -191,12 +194,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="disk radius in the normalised unit (the volume's longest box edge = 1); "
         "edges come out in [R, 2R]",
     )
-    pm.add_argument(
-        "--adaptive",
-        action="store_true",
-        help="radii from the surface curvature, in [R, LAM * R] (isojax.curvature_radius)",
-    )
-    pm.add_argument("--lam", type=float, default=8.0, metavar="LAM", help="max/min radius (8)")
+    add_adaptive_args(pm)
     pm.add_argument(
         "--grade",
         type=float,
