@@ -1,22 +1,16 @@
 """isojax: unbiased sampling, integration and meshing of trilinear isosurfaces in JAX."""
 
-from . import analysis, examples, scale
+from . import analysis, chunked, examples, scale
 from ._allocator import keep_freed_memory
 from .delaunay import close_surface, inside_of, restricted_delaunay
-from .gradients import Gradient, integrate_grad
-from .integrate import Estimate, integrate
+from .gradients import Gradient
+from .integrate import Estimate, integrate, integrate_grad
 from .io import load, load_raw
-from .poisson import (
-    Coverage,
-    PoissonDisk,
-    PoissonDiskInfo,
-    coverage,
-    curvature_radius,
-    poisson_disk,
-)
+from .poisson import Coverage, PoissonDisk, PoissonDiskInfo, coverage, poisson_disk
 from .quality import marching_cubes, mesh_quality, point_mesh_distance, triangle_quality
 from .sampling import RegionTable, SampleInfo, region_table, sample, sample_with_normals
 from .sdf import mesh_sdf
+from .sizing import curvature_radius
 from .surface import EmptySurfaceError, Isosurface, isosurface
 from .volume import Volume
 
@@ -24,6 +18,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "analysis",
+    "chunked",
     "close_surface",
     "Coverage",
     "Estimate",

@@ -4,7 +4,7 @@ Everything here is a pure function of arrays, jitted with the shape-setting
 arguments static and vmapped over cells or proposals. The public modules
 (`surface`, `sampling`, `integrate`) validate inputs and call these.
 
-Cell mathematics (DESIGN §2). A cell is an axis-aligned box with the 8 values
+Cell mathematics (docs/design.md §2). A cell is an axis-aligned box with the 8 values
 of the trilinear interpolant at its corners, corner index ``dx + 2 dy + 4 dz``.
 For a chart along axis ``a`` write the cell-local coordinates as ``(u, v, t)``
 with ``t`` along ``a`` and ``(u, v)`` the other two axes in increasing order;
@@ -39,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._streams import Stream, stream, unit
+
 ROW = 16
 # The paper's step gamma switches a chart on at |n_i| >= 1/sqrt(3). Exactly there
 # (planes with normal (1, 1, 1)/sqrt(3), e.g. x + y + z = c) float rounding would
@@ -53,48 +55,6 @@ _UVT = ((1, 2, 0), (0, 2, 1), (0, 1, 2))
 
 REGIONS = ("face", "bbox", "tiles")
 WEIGHTS = ("continuous", "step")
-
-
-# --------------------------------------------------------------------------
-# random bits: counter-based hashing, one independent stream per uniform
-# --------------------------------------------------------------------------
-# XLA's CPU loop fusion computes each output element on its own, so a hash that
-# yields several words at once would be recomputed for each word used. Each
-# uniform is therefore its own stream: Wellons' "triple32" (a 32-bit integer
-# hash with near-ideal avalanche) of the proposal counter offset by two seed words.
-N_SEEDS = 32  # two words per stream; streams 0-4 i.i.d., 5-7 stratified, 8-9 integrate
-
-
-def _triple32(x):
-    x = x ^ (x >> jnp.uint32(17))
-    x = x * jnp.uint32(0xED5AD4BB)
-    x = x ^ (x >> jnp.uint32(11))
-    x = x * jnp.uint32(0xAC4C1B51)
-    x = x ^ (x >> jnp.uint32(15))
-    x = x * jnp.uint32(0x31848BAB)
-    return x ^ (x >> jnp.uint32(14))
-
-
-def stream(seeds, k, lo, hi):
-    """32 random bits of stream ``k`` for proposal number ``hi * 2**32 + lo``.
-
-    ``hi`` may be a scalar (one batch never straddles a multiple of 2**32), in
-    which case its mixing costs nothing per lane.
-    """
-    if not 0 <= 2 * k + 1 < N_SEEDS:  # a clamped index would silently repeat a stream
-        raise IndexError(f"stream {k} needs more than {N_SEEDS} seed words")
-    x = lo * jnp.uint32(0x9E3779B9) + seeds[2 * k]
-    return _triple32(_triple32(x) ^ _triple32(hi + seeds[2 * k + 1]))
-
-
-def _unit(bits):
-    """uint32 -> float32 uniform on [0, 1) with 24 random bits."""
-    return (bits >> jnp.uint32(8)).astype(jnp.float32) * jnp.float32(2.0**-24)
-
-
-def seeds_from_key(key) -> jax.Array:
-    """Seed words drawn from a JAX key (one threefry call)."""
-    return jax.random.bits(key, (N_SEEDS,), jnp.uint32)
 
 
 # --------------------------------------------------------------------------
@@ -353,8 +313,9 @@ def draw_uniforms(seeds, start_lo, start_hi, *, batch):
     that XLA cannot fuse the hash into (and repeat it in) every consumer.
     """
     lo = start_lo + jnp.arange(batch, dtype=jnp.uint32)
-    slot = stream(seeds, 0, lo, start_hi)
-    return (slot, *(_unit(stream(seeds, k, lo, start_hi)) for k in (1, 2, 3, 4)))
+    slot = stream(seeds, Stream.SLOT, lo, start_hi)
+    uniforms = (Stream.COIN, Stream.XI, Stream.ETA, Stream.U)
+    return (slot, *(unit(stream(seeds, k, lo, start_hi)) for k in uniforms))
 
 
 @functools.partial(jax.jit, static_argnames=("log2_slots",))
@@ -437,7 +398,8 @@ def box_rows(vals, size, count, slot_bits, coin, thresholds, bounds, *, log2_slo
 def draw_given(seeds, start_lo, *, batch):
     """Uniforms (xi, eta, u) for stratified proposals ``start .. start + batch - 1``."""
     lo = start_lo + jnp.arange(batch, dtype=jnp.uint32)
-    return tuple(_unit(stream(seeds, k, lo, jnp.uint32(0))) for k in (5, 6, 7))
+    ks = (Stream.STRATIFIED_XI, Stream.STRATIFIED_ETA, Stream.STRATIFIED_U)
+    return tuple(unit(stream(seeds, k, lo, jnp.uint32(0))) for k in ks)
 
 
 def to_numpy(x) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Compiled fragment splitting for uniform Poisson-disk gap filling (numba).
 
-The numpy version (:func:`isojax.poisson._split` with a covering test) builds
+The numpy version (:func:`isojax._gapfill.split` with a covering test) builds
 several temporaries per child; this loop does the same arithmetic in the same
 order, one child at a time, so that both give identical fragments.
 """

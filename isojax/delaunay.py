@@ -3,7 +3,7 @@
 A triangle ``(a, b, c)`` of samples is *restricted Delaunay* iff its dual Voronoi
 edge (the points nearer to ``a, b, c`` than to any other sample) meets the
 surface. :func:`restricted_delaunay` finds these triangles without a global
-tetrahedralisation (DESIGN §4), so coplanar samples (planes) and nearly
+tetrahedralisation (docs/design.md §7), so coplanar samples (planes) and nearly
 cospherical ones (spheres) need no special care:
 
 1. For a maximal sampling every surface point ``x`` has its nearest sample
@@ -21,7 +21,7 @@ cospherical ones (spheres) need no special care:
 
 Because the crossing is within ``r`` of the vertices and samples are ``>= r``
 apart, every kept triangle has circumradius ``R <= r`` and edges ``>= r``: its
-angles lie in ``[30°, 120°]`` and its edges in ``[r, 2r]`` (DESIGN §4). Each
+angles lie in ``[30°, 120°]`` and its edges in ``[r, 2r]`` (docs/design.md §7). Each
 facet is oriented so that its normal points out of the ``inside`` region at its
 crossing. Where the surface has no feature size at the scale of ``r`` (features
 thinner than about ``r``; in noisy CT also near-pinches at saddles close to the
@@ -43,8 +43,8 @@ from scipy.spatial import cKDTree
 
 from . import _kernels as K
 from ._rdt import facets as _facets
+from ._validate import check_surface, ram_bytes
 from .poisson import PoissonDisk
-from .sampling import _check_surface, ram_bytes
 from .surface import Isosurface
 from .volume import Volume
 
@@ -175,7 +175,7 @@ def restricted_delaunay(
     t0 = time.perf_counter()
     if not isinstance(pd, PoissonDisk):
         raise TypeError(f"expected a PoissonDisk from isojax.poisson_disk, got {type(pd).__name__}")
-    _check_surface(surf)
+    check_surface(surf)
     sign = _sign(inside)
     pts = np.asarray(pd.points, np.float64)
     n = pts.shape[0]

@@ -34,7 +34,6 @@ correlation, the shared crease points included.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -43,17 +42,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _kernels as K
-from .volume import Volume
+from ._streams import Mix, Stream, interior_uniforms, stream, triple32, unit
 
-__all__ = ["Gradient", "integrate_grad"]
+__all__ = ["Gradient", "GradConfig", "Integrand", "corner_grads", "interior_value", "make_config"]
 
 # lanes (proposals) per lax.map chunk: a few dozen values per lane are alive at once
 _LANES_PER_CHUNK = 1 << 16
-# random streams: the interior proposals are integrate's own (streams 8, 9 and
-# the same counters), so that one pass gives the value and its gradient; the
-# crease points have their own stream
-_S_XI, _S_ETA, _S_CREASE = 8, 9, 12
-_REGION_MIX = 0x85EBCA6B  # mixed into the (cell, chart) counter
+# random streams (isojax._streams): the interior proposals are integrate's own
+# (interior_uniforms, the same region ids), so that one pass gives the value and its
+# gradient; the crease points have their own stream
 
 
 class GradConfig(NamedTuple):
@@ -220,11 +217,8 @@ def _interior_lanes(z8, o, s, seeds, cell_uid, cfg):
     area = jnp.where(ok, hh[:, 0] * hh[:, 1] * (u1 - u0) * (v1 - v0), 0.0)
     n = cfg.batches * cfg.per_region
     lo = jnp.arange(n, dtype=jnp.uint32)[None, :]
-    hi = (cell_uid * jnp.uint32(3) + jnp.arange(3, dtype=jnp.uint32)[:, None]) ^ jnp.uint32(
-        _REGION_MIX
-    )
-    xi = K._unit(K.stream(seeds, _S_XI, lo, hi))
-    eta = K._unit(K.stream(seeds, _S_ETA, lo, hi))
+    region_id = cell_uid * jnp.uint32(3) + jnp.arange(3, dtype=jnp.uint32)[:, None]
+    xi, eta = interior_uniforms(seeds, region_id, lo)
     u = u0[:, None] + (u1 - u0)[:, None] * xi  # (3, n)
     v = v0[:, None] + (v1 - v0)[:, None] * eta
     return u, v, hh, oo, area
@@ -366,9 +360,9 @@ def _crease_interval(fs, d):
 
 def _face_hash(pos):
     """32-bit hash of a face's grid position and axis, ``pos (..., 4)`` int32."""
-    h = K._triple32(pos[..., 0].astype(jnp.uint32) ^ jnp.uint32(0x68E31DA4))
+    h = triple32(pos[..., 0].astype(jnp.uint32) ^ jnp.uint32(Mix.FACE))
     for k in (1, 2, 3):
-        h = K._triple32(h ^ pos[..., k].astype(jnp.uint32))
+        h = triple32(h ^ pos[..., k].astype(jnp.uint32))
     return h
 
 
@@ -396,7 +390,7 @@ def _crease(z8, o, s, idx, seeds, fp, params, cfg):
     axes = jnp.broadcast_to(jnp.arange(3, dtype=jnp.int32)[:, None, None], (3, 2, 1))
     hi = _face_hash(jnp.concatenate([pos, axes], axis=-1))  # (3, 2)
     lane = jnp.arange(2 * nb * ns, dtype=jnp.uint32).reshape(2, nb * ns)
-    r = K._unit(K.stream(seeds, _S_CREASE, lane[None, None], hi[:, :, None, None]))
+    r = unit(stream(seeds, Stream.CREASE, lane[None, None], hi[:, :, None, None]))
     strat = (jnp.arange(nb * ns) % ns).astype(jnp.float32)[None, None, None, :]
     ex = (Ellipsis, None)
     q = q0[ex] + (q1 - q0)[ex] * (strat + r) / ns  # (3, 2, 2, L)
@@ -531,149 +525,3 @@ def make_config(m: int, n: int, *, batches: int, crease: int | None = None) -> G
     lanes = batches * max(3 * per, 12 * ns)
     chunk = max(1, min(m, _LANES_PER_CHUNK // lanes))
     return GradConfig(per_region=per, crease=ns, batches=batches, chunk=chunk)
-
-
-# --------------------------------------------------------------------------
-# public: gradients with standard errors, on a volume's grid
-# --------------------------------------------------------------------------
-def integrate_grad(
-    key: jax.Array,
-    vol: Volume,
-    level,
-    n: int = 1_000_000,
-    f: Callable | None = None,
-    *,
-    params=None,
-    capacity: int | None = None,
-    batches: int = 16,
-):
-    """Estimate ``∫ f dA`` over ``F = level`` and its gradient, with standard errors.
-
-    The gradient is with respect to every grid value of ``vol``, the level, and
-    ``params`` (``f(p, normal, params)``); it is the estimator that
-    ``jax.grad`` of :func:`isojax.integrate` uses, here split into ``batches``
-    independent batches so that each entry gets a standard error.
-
-    Parameters
-    ----------
-    key : jax.Array
-    vol : Volume
-    level : float
-    n : int
-        Proposals for the value and, separately, for the gradient's interior term.
-    f : callable, optional
-        ``f(p, normal)``, or ``f(p, normal, params)`` when ``params`` is given.
-    params : pytree of arrays, optional
-    capacity : int, optional
-        Table slots, as for :func:`isojax.isosurface` (needed under ``jit``).
-    batches : int
-        Independent batches behind the standard errors (>= 2).
-
-    Returns
-    -------
-    (Estimate, Gradient)
-        The value (as :func:`isojax.integrate`) and the gradient estimates. An
-        empty surface gives zeros.
-
-    >>> import jax, numpy as np, isojax
-    >>> vol = isojax.examples.sphere(24, radius=0.3)
-    >>> est, grad = isojax.integrate_grad(jax.random.key(0), vol, 0.0, 200_000)
-    >>> bool(abs(grad.level - 8 * np.pi * 0.3) < 5 * grad.level_stderr + 0.05)
-    True
-    """
-    from .integrate import _check_common
-
-    if not isinstance(vol, Volume):
-        raise TypeError(f"integrate_grad expects an isojax.Volume, got {type(vol).__name__}")
-    if isinstance(batches, bool) or not isinstance(batches, int) or batches < 2:
-        raise ValueError(f"batches must be an integer >= 2, got {batches!r}")
-    _check_common(n, f, params)
-    return _estimate(key, vol, level, n, f, params, capacity, batches)
-
-
-def _estimate(key, vol, level, n, f, params, capacity, batches, crease=None):
-    """:func:`integrate_grad` after validation; ``crease=0`` drops the crease terms.
-
-    The crease-free estimator (the pathwise derivative at fixed proposal
-    rectangles) is biased; it is kept for the tests' negative control.
-    """
-    from .integrate import integrate
-    from .surface import isosurface
-
-    surf = isosurface(vol, level, capacity=capacity)
-    est = integrate(key, surf, n, f, params=params)
-    shape = vol.shape
-    m = surf.num_cells
-    if m == 0:
-        z = jnp.zeros((), jnp.float32)
-        zg = jnp.zeros(shape, jnp.float32)
-        pz = None if params is None else jax.tree_util.tree_map(jnp.zeros_like, params)
-        return est, Gradient(zg, zg, z, z, pz, pz, batches)
-    if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
-        raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
-    fp, allp = hoist_closure(Integrand(f, params is not None), params)
-    cfg = make_config(m, n, batches=batches, crease=crease)
-    seeds = K.seeds_from_key(jax.random.fold_in(key, 0x6A7D))
-    cells = _cells_on_grid(surf.origin, surf.size, vol)
-    gv, gvs, gl, gls, gp, gps = _integrate_grad(
-        seeds,
-        surf.corners,
-        surf.origin,
-        surf.size,
-        surf.level,
-        surf.valid,
-        cells,
-        allp,
-        shape=shape,
-        fp=fp,
-        cfg=cfg,
-        with_params=params is not None,
-    )
-    nan = jnp.where(surf.overflow, jnp.nan, 1.0)
-    gp, gps = (None, None) if params is None else (gp, gps)
-    return est, Gradient(gv * nan, gvs * nan, gl * nan, gls * nan, gp, gps, batches)
-
-
-def _cells_on_grid(origin, size, vol: Volume):
-    """Grid index (i, j, k) of each cell's corner 0 (world origin and spacing are exact)."""
-    o = jnp.asarray(vol.origin, jnp.float32)
-    sp = jnp.asarray(vol.spacing, jnp.float32)
-    idx = jnp.round((origin - o[None, :]) / sp[None, :]).astype(jnp.int32)
-    hi = jnp.asarray(np.asarray(vol.shape) - 2, jnp.int32)
-    return jnp.clip(idx, 0, hi[None, :])
-
-
-@functools.partial(jax.jit, static_argnames=("shape", "fp", "cfg", "with_params"))
-def _integrate_grad(
-    seeds, corners, origin, size, level, valid, cells, allp, *, shape, fp, cfg, with_params
-):
-    g = corner_grads(seeds, corners, origin, size, level, valid, allp, fp, cfg)[0]  # (B, M, 8)
-    nb = cfg.batches
-    offs = np.array([(dx, dy, dz) for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
-    pos = cells[:, None, :] + jnp.asarray(offs, jnp.int32)[None, :, :]  # (M, 8, 3)
-    flat = (pos[..., 0] * shape[1] + pos[..., 1]) * shape[2] + pos[..., 2]
-    size_ = shape[0] * shape[1] * shape[2]
-
-    def scatter(gb):
-        return jnp.zeros(size_, jnp.float32).at[flat.ravel()].add(gb.ravel())
-
-    # two passes (mean, then squared deviations): no float32 cancellation
-    mean = scatter(jnp.mean(g, axis=0))
-
-    def step(acc, gb):
-        dev = scatter(gb) - mean
-        return acc + dev * dev, None
-
-    ss, _ = jax.lax.scan(step, jnp.zeros(size_, jnp.float32), g)
-    var = ss / (nb * (nb - 1))
-    gl_b = -jnp.sum(g, axis=(1, 2))
-    gl = jnp.mean(gl_b)
-    gls = jnp.std(gl_b, ddof=1) / np.sqrt(nb)
-    gp = gps = None
-    if with_params:
-        jac = jax.jacrev(
-            lambda p: interior_value(seeds, corners, origin, size, level, valid, p, fp, cfg)
-        )(allp)[0]
-        gp = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), jac)
-        gps = jax.tree_util.tree_map(lambda x: jnp.std(x, axis=0, ddof=1) / np.sqrt(nb), jac)
-    return mean.reshape(shape), jnp.sqrt(var).reshape(shape), gl, gls, gp, gps

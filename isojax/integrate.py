@@ -33,13 +33,18 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from . import _kernels as K
 from . import gradients as G
-from .surface import Isosurface
+from ._streams import Salt, derive, interior_uniforms, seeds_from_key
+from ._validate import check_integrand, check_integrate_options
+from .gradients import Gradient
+from .surface import Isosurface, isosurface
+from .volume import Volume
 
-__all__ = ["Estimate", "integrate"]
+__all__ = ["Estimate", "integrate", "integrate_grad"]
 
 _LANES_PER_CHUNK = 1 << 18
 
@@ -110,11 +115,8 @@ def integrate(
     """
     if not isinstance(surf, Isosurface):
         raise TypeError(f"expected an isojax.Isosurface, got {type(surf).__name__}")
-    _check_common(n, f, params)
-    if weights not in K.WEIGHTS:
-        raise ValueError(f"weights must be one of {K.WEIGHTS}, got {weights!r}")
-    if regions not in ("bbox", "face"):
-        raise ValueError(f"integrate supports regions 'bbox' or 'face', got {regions!r}")
+    check_integrand(n, f, params)
+    check_integrate_options(weights, regions)
     if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
         raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
     m = surf.num_cells
@@ -123,17 +125,13 @@ def integrate(
         return Estimate(z, z, jnp.zeros((), jnp.int32))
     per_region = max(2, -(-n // (3 * m)))
     chunk = max(1, min(m, _LANES_PER_CHUNK // (3 * per_region)))
-    seeds = K.seeds_from_key(key)
+    seeds = seeds_from_key(key)
     fp, allp = (
         (None, ()) if f is None else G.hoist_closure(G.Integrand(f, params is not None), params)
     )
     value, var = _integrate(
         seeds,
-        surf.corners,
-        surf.origin,
-        surf.size,
-        surf.level,
-        surf.valid,
+        *_table(surf),
         surf.overflow,
         allp,
         per_region=per_region,
@@ -147,20 +145,9 @@ def integrate(
     return Estimate(value, jnp.sqrt(var), count)
 
 
-def _check_common(n, f, params):
-    if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
-        raise ValueError(f"n must be a positive integer (static), got {n!r}")
-    if f is not None and not callable(f):
-        raise TypeError("f must be a function f(p, normal) -> scalar")
-    if params is not None:
-        if f is None:
-            raise ValueError("params are passed to f(p, normal, params): give f as well")
-        for leaf in jax.tree_util.tree_leaves(params):
-            if not jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
-                raise TypeError(
-                    f"params must be a pytree of floating-point arrays, got a leaf of dtype "
-                    f"{jnp.result_type(leaf)}"
-                )
+def _table(surf: Isosurface):
+    """The traced arrays of a table, in the order the jitted estimators take them."""
+    return surf.corners, surf.origin, surf.size, surf.level, surf.valid
 
 
 class _Static(NamedTuple):
@@ -277,10 +264,8 @@ def _forward(st, seeds, corners, origin, size, level, valid, params):
         area = area.reshape(-1)
         nr = rows.shape[0]
         rid = ci * jnp.uint32(nr) + jnp.arange(nr, dtype=jnp.uint32)
-        lo = jnp.broadcast_to(jnp.arange(per_region, dtype=jnp.uint32), (nr, per_region))
-        hi = jnp.broadcast_to(rid[:, None] ^ jnp.uint32(G._REGION_MIX), (nr, per_region))
-        xi = K._unit(K.stream(seeds, G._S_XI, lo, hi))
-        eta = K._unit(K.stream(seeds, G._S_ETA, lo, hi))
+        lanes = jnp.arange(per_region, dtype=jnp.uint32)[None, :]
+        xi, eta = interior_uniforms(seeds, rid[:, None], lanes)
         cols = [rows[:, i, None] for i in range(K.ROW)]
         point, normal, inside, w = K.evaluate(cols, xi, eta, weights)
         h = w
@@ -296,3 +281,140 @@ def _forward(st, seeds, corners, origin, size, level, valid, params):
 
     vals, vars_ = jax.lax.map(body, xs)
     return jnp.sum(vals), jnp.sum(vars_)
+
+
+# --------------------------------------------------------------------------
+# public: gradients with standard errors, on a volume's grid
+# --------------------------------------------------------------------------
+def integrate_grad(
+    key: jax.Array,
+    vol: Volume,
+    level,
+    n: int = 1_000_000,
+    f: Callable | None = None,
+    *,
+    params=None,
+    capacity: int | None = None,
+    batches: int = 16,
+):
+    """Estimate ``∫ f dA`` over ``F = level`` and its gradient, with standard errors.
+
+    The gradient is with respect to every grid value of ``vol``, the level, and
+    ``params`` (``f(p, normal, params)``); it is the estimator that
+    ``jax.grad`` of :func:`isojax.integrate` uses, here split into ``batches``
+    independent batches so that each entry gets a standard error.
+
+    Parameters
+    ----------
+    key : jax.Array
+    vol : Volume
+    level : float
+    n : int
+        Proposals for the value and, separately, for the gradient's interior term.
+    f : callable, optional
+        ``f(p, normal)``, or ``f(p, normal, params)`` when ``params`` is given.
+    params : pytree of arrays, optional
+    capacity : int, optional
+        Table slots, as for :func:`isojax.isosurface` (needed under ``jit``).
+    batches : int
+        Independent batches behind the standard errors (>= 2).
+
+    Returns
+    -------
+    (Estimate, Gradient)
+        The value (as :func:`isojax.integrate`) and the gradient estimates. An
+        empty surface gives zeros.
+
+    >>> import jax, numpy as np, isojax
+    >>> vol = isojax.examples.sphere(24, radius=0.3)
+    >>> est, grad = isojax.integrate_grad(jax.random.key(0), vol, 0.0, 200_000)
+    >>> bool(abs(grad.level - 8 * np.pi * 0.3) < 5 * grad.level_stderr + 0.05)
+    True
+    """
+    if not isinstance(vol, Volume):
+        raise TypeError(f"integrate_grad expects an isojax.Volume, got {type(vol).__name__}")
+    if isinstance(batches, bool) or not isinstance(batches, int) or batches < 2:
+        raise ValueError(f"batches must be an integer >= 2, got {batches!r}")
+    check_integrand(n, f, params)
+    return _estimate_grad(key, vol, level, n, f, params, capacity, batches)
+
+
+def _estimate_grad(key, vol, level, n, f, params, capacity, batches, crease=None):
+    """:func:`integrate_grad` after validation; ``crease=0`` drops the crease terms.
+
+    The crease-free estimator (the pathwise derivative at fixed proposal
+    rectangles) is biased; it is kept for the tests' negative control.
+    """
+    surf = isosurface(vol, level, capacity=capacity)
+    est = integrate(key, surf, n, f, params=params)
+    shape = vol.shape
+    m = surf.num_cells
+    if m == 0:
+        z = jnp.zeros((), jnp.float32)
+        zg = jnp.zeros(shape, jnp.float32)
+        pz = None if params is None else jax.tree_util.tree_map(jnp.zeros_like, params)
+        return est, Gradient(zg, zg, z, z, pz, pz, batches)
+    if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
+        raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
+    fp, allp = G.hoist_closure(G.Integrand(f, params is not None), params)
+    cfg = G.make_config(m, n, batches=batches, crease=crease)
+    seeds = seeds_from_key(derive(key, Salt.GRADIENT))
+    cells = _cells_on_grid(surf.origin, surf.size, vol)
+    gv, gvs, gl, gls, gp, gps = _integrate_grad(
+        seeds,
+        *_table(surf),
+        cells,
+        allp,
+        shape=shape,
+        fp=fp,
+        cfg=cfg,
+        with_params=params is not None,
+    )
+    nan = jnp.where(surf.overflow, jnp.nan, 1.0)
+    gp, gps = (None, None) if params is None else (gp, gps)
+    return est, Gradient(gv * nan, gvs * nan, gl * nan, gls * nan, gp, gps, batches)
+
+
+def _cells_on_grid(origin, size, vol: Volume):
+    """Grid index (i, j, k) of each cell's corner 0 (world origin and spacing are exact)."""
+    o = jnp.asarray(vol.origin, jnp.float32)
+    sp = jnp.asarray(vol.spacing, jnp.float32)
+    idx = jnp.round((origin - o[None, :]) / sp[None, :]).astype(jnp.int32)
+    hi = jnp.asarray(np.asarray(vol.shape) - 2, jnp.int32)
+    return jnp.clip(idx, 0, hi[None, :])
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "fp", "cfg", "with_params"))
+def _integrate_grad(
+    seeds, corners, origin, size, level, valid, cells, allp, *, shape, fp, cfg, with_params
+):
+    g = G.corner_grads(seeds, corners, origin, size, level, valid, allp, fp, cfg)[0]  # (B, M, 8)
+    nb = cfg.batches
+    offs = np.array([(dx, dy, dz) for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+    pos = cells[:, None, :] + jnp.asarray(offs, jnp.int32)[None, :, :]  # (M, 8, 3)
+    flat = (pos[..., 0] * shape[1] + pos[..., 1]) * shape[2] + pos[..., 2]
+    size_ = shape[0] * shape[1] * shape[2]
+
+    def scatter(gb):
+        return jnp.zeros(size_, jnp.float32).at[flat.ravel()].add(gb.ravel())
+
+    # two passes (mean, then squared deviations): no float32 cancellation
+    mean = scatter(jnp.mean(g, axis=0))
+
+    def step(acc, gb):
+        dev = scatter(gb) - mean
+        return acc + dev * dev, None
+
+    ss, _ = jax.lax.scan(step, jnp.zeros(size_, jnp.float32), g)
+    var = ss / (nb * (nb - 1))
+    gl_b = -jnp.sum(g, axis=(1, 2))
+    gl = jnp.mean(gl_b)
+    gls = jnp.std(gl_b, ddof=1) / np.sqrt(nb)
+    gp = gps = None
+    if with_params:
+        jac = jax.jacrev(
+            lambda p: G.interior_value(seeds, corners, origin, size, level, valid, p, fp, cfg)
+        )(allp)[0]
+        gp = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), jac)
+        gps = jax.tree_util.tree_map(lambda x: jnp.std(x, axis=0, ddof=1) / np.sqrt(nb), jac)
+    return mean.reshape(shape), jnp.sqrt(var).reshape(shape), gl, gls, gp, gps

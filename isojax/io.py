@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from isojax import examples as _examples
+from isojax.chunked import ChunkedVolume, open_zarr
 from isojax.volume import Volume
 
 __all__ = ["SUPPORTED_FORMATS", "load", "load_raw", "save_npz"]
@@ -293,7 +294,7 @@ def _load_tiff_dir(path: Path):
 # --------------------------------------------------------------------------- public API
 
 
-def load(path, *, spacing=None, key: str | None = None) -> Volume:
+def load(path, *, spacing=None, key: str | None = None) -> Volume | ChunkedVolume:
     """Load a 3-D scan, or a built-in example, as a :class:`Volume`.
 
     Parameters
@@ -318,7 +319,7 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
           (tifffile returns ``(z, y, x)``; the array is transposed to
           ``[x, y, z]``); spacing 1.
         * ``.zarr`` (or a directory with zarr metadata): opened lazily as an
-          :class:`isojax.scale.ChunkedVolume` (needs the ``dask`` extra); the
+          :class:`isojax.chunked.ChunkedVolume` (needs the ``dask`` extra); the
           array at the root, or ``key`` (default ``"values"``) of a group;
           spacing and origin from its ``spacing``/``origin`` attributes.
         * directory: each ``.tif``/``.tiff`` file is one z slice ``(y, x)``,
@@ -339,7 +340,7 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
     Volume
         Values ``(nx, ny, nz)`` in the file's dtype (native byte order). A 4-D
         array with a leading or trailing axis of length 1 is squeezed to 3-D.
-        A zarr store gives an :class:`isojax.scale.ChunkedVolume` instead (use
+        A zarr store gives an :class:`isojax.chunked.ChunkedVolume` instead (use
         the functions of :mod:`isojax.scale`, or ``.to_volume()`` if it fits).
 
     Raises
@@ -367,8 +368,6 @@ def load(path, *, spacing=None, key: str | None = None) -> Volume:
             hint = f" (built-in examples are: {', '.join(_examples.EXAMPLES)})"
         raise FileNotFoundError(f"no such file or directory: {str(p)!r}{hint}")
     if _is_zarr(p):  # chunked storage: opened lazily, never read whole
-        from isojax.scale import open_zarr
-
         return open_zarr(p, spacing=spacing, key=key)
     if key is not None and _suffix(p) != ".npz":
         raise ValueError(f"key={key!r} only applies to .npz and zarr files, not {p.name!r}")

@@ -49,29 +49,24 @@ numba), bit-identical to the numpy :func:`_split` that adaptive sampling uses.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import time
 from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
-import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _kernels as K
+from . import _pipeline as pipe
+from ._gapfill import LANES, Fragments, box_darts, split, trilinear
+from ._info import Fractions
 from ._split import split_uniform
-from .sampling import (
-    DEFAULT_REGIONS,
-    DEFAULT_TILES,
-    _check_key,
-    _check_options,
-    _check_surface,
-    ram_bytes,
-    region_table,
-)
+from ._streams import Salt, derive, seeds_from_key
+from ._validate import check_key, check_lam, check_radius, check_surface, ram_bytes
+from .sampling import DEFAULT_REGIONS, TableOptions, table_for
+from .sizing import curvature_radius, radius_field
 from .surface import Isosurface
 
 __all__ = ["poisson_disk", "coverage", "curvature_radius", "PoissonDisk", "PoissonDiskInfo"]
@@ -85,20 +80,9 @@ _MAX_DEPTH = 34  # fragment edge >= voxel * 2**-34: float64 still resolves it 2*
 _BYTES_PER_POINT = 4096  # host memory per expected point (points, trees, fragments)
 _EPS = 1e-9  # relative margin: conflicts at d < r (1 + eps/2); cover tests d <= r (1 - eps)
 _NEIGHBOURS = 2  # samples tried per fragment by the one-disk covering test
-_LANES = 1 << 15  # proposals per kernel launch
 
 
-class PoissonDiskInfo(NamedTuple):
-    """Counts of one Poisson-disk run (the paper's Table 1 columns, Fig. 8).
-
-    Every dart is one of: out of its cell (``out_of_cell``, the paper's *oob*),
-    rejected by the surface sampler (``rejected``, *rej1*), rejected by a
-    conflict (``conflicts``, *rej2*) or accepted (``accepted``, *acc*).
-    ``fragments[i]`` is the number of uncovered fragments after gap-filling
-    iteration ``i`` (``fragments[0]``: after the initial darts). ``remaining``
-    fragments were left at the depth cap: the set is ``maximal`` iff it is 0.
-    """
-
+class _PoissonCounts(NamedTuple):
     count: int
     proposals: int
     out_of_cell: int
@@ -112,21 +96,23 @@ class PoissonDiskInfo(NamedTuple):
     radius: float
     seconds: float
 
-    @property
-    def out_of_cell_fraction(self) -> float:
-        return self.out_of_cell / max(self.proposals, 1)
 
-    @property
-    def rejected_fraction(self) -> float:
-        return self.rejected / max(self.proposals, 1)
+class PoissonDiskInfo(Fractions, _PoissonCounts):
+    """Counts of one Poisson-disk run (the paper's Table 1 columns, Fig. 8).
+
+    Every dart is one of: out of its cell (``out_of_cell``, the paper's *oob*),
+    rejected by the surface sampler (``rejected``, *rej1*), rejected by a
+    conflict (``conflicts``, *rej2*) or accepted (``accepted``, *acc*).
+    ``fragments[i]`` is the number of uncovered fragments after gap-filling
+    iteration ``i`` (``fragments[0]``: after the initial darts). ``remaining``
+    fragments were left at the depth cap: the set is ``maximal`` iff it is 0.
+    """
+
+    __slots__ = ()
 
     @property
     def conflict_fraction(self) -> float:
-        return self.conflicts / max(self.proposals, 1)
-
-    @property
-    def accepted_fraction(self) -> float:
-        return self.accepted / max(self.proposals, 1)
+        return self._fraction(self.conflicts)
 
     @property
     def points_per_second(self) -> float:
@@ -359,403 +345,23 @@ class _Packing:
 # ----------------------------------------------------------------------------- fragments
 
 
-@dataclasses.dataclass
-class _Fragments:
-    """Dyadic sub-boxes of boundary voxels, float64, values relative to the level."""
-
-    org: np.ndarray  # (F, 3) world
-    size: np.ndarray  # (F, 3) world
-    vals: np.ndarray  # (F, 8) F - c at the corners
-    rad: np.ndarray | None  # (F, 8) radius field at the corners, or None
-    depth: int
-    nb: np.ndarray | None = None  # (F, k) samples that may cover it, -1 padded
-
-    @property
-    def n(self) -> int:
-        return int(self.org.shape[0])
-
-    def take(self, mask) -> _Fragments:
-        return _Fragments(
-            self.org[mask],
-            self.size[mask],
-            self.vals[mask],
-            None if self.rad is None else self.rad[mask],
-            self.depth,
-            None if self.nb is None else self.nb[mask],
-        )
-
-    def rlo(self):
-        return None if self.rad is None else self.rad.min(axis=1)
-
-
-def _corner_offsets() -> np.ndarray:
-    """(8, 3) 0/1 offsets of corner ``dx + 2 dy + 4 dz``."""
-    i = np.arange(8)
-    return np.stack([i & 1, (i >> 1) & 1, (i >> 2) & 1], axis=1).astype(np.float64)
-
-
-_OFF = _corner_offsets()
-
-
-def _grid27(vals: np.ndarray) -> np.ndarray:
-    """(F, 8) corner values -> (F, 3, 3, 3) values at the corners of the 8 half-size boxes.
-
-    The trilinear interpolant restricted to a sub-box is trilinear with the
-    interpolated corner values; at the midpoints of a 2x2x2 block those are
-    averages along each axis in turn. Axes are ``[F, z, y, x]``.
-    """
-    f = vals.reshape(-1, 2, 2, 2)  # [F, dz, dy, dx]
-    g = np.empty((f.shape[0], 3, 3, 3))
-    g[:, ::2, ::2, ::2] = f
-    g[:, 1, ::2, ::2] = 0.5 * (f[:, 0] + f[:, 1])
-    g[:, :, 1, ::2] = 0.5 * (g[:, :, 0, ::2] + g[:, :, 2, ::2])
-    g[:, :, :, 1] = 0.5 * (g[:, :, :, 0] + g[:, :, :, 2])
-    return g
-
-
-def _children(g: np.ndarray, parent: np.ndarray, child: np.ndarray) -> np.ndarray:
-    """(k, 8) corner values of children ``child`` (0..7) of ``parent`` from the 27-grids."""
-    ex, ey, ez = child & 1, (child >> 1) & 1, (child >> 2) & 1
-    out = np.empty((parent.size, 8))
-    for k in range(8):
-        dx, dy, dz = k & 1, (k >> 1) & 1, (k >> 2) & 1
-        out[:, k] = g[parent, ez + dz, ey + dy, ex + dx]
-    return out
-
-
-def _window(g, op):
-    """op over each 2x2x2 window of the 27-grids: (F, 3, 3, 3) -> (F, 8) by child index."""
-    a = op(g[:, :, :, :-1], g[:, :, :, 1:])
-    a = op(a[:, :, :-1], a[:, :, 1:])
-    a = op(a[:, :-1], a[:, 1:])
-    return a.reshape(-1, 8)  # [F, ez, ey, ex] -> child ex + 2 ey + 4 ez
-
-
-def _split(fr: _Fragments, covered=None) -> _Fragments:
-    """The 8 children of every fragment that meet the surface (exact corner test).
-
-    ``covered(org, size, nb) -> mask``, if given, drops covered children before
-    their corner values are gathered (children inherit their parent's ``nb``):
-    the reference for the compiled :func:`isojax._split.split_uniform`.
-    """
-    g = _grid27(fr.vals)
-    lo, hi = _window(g, np.minimum), _window(g, np.maximum)
-    keep = np.flatnonzero(((lo <= 0) & (hi >= 0) & ~((lo == 0) & (hi == 0))).ravel())
-    parent, child = keep >> 3, keep & 7
-    half = 0.5 * fr.size[parent]
-    org = fr.org[parent] + half * _OFF[child]
-    nb = None if fr.nb is None else fr.nb[parent]
-    if covered is not None:
-        live = ~covered(org, half, nb)
-        parent, child, half, org = parent[live], child[live], half[live], org[live]
-        nb = None if nb is None else nb[live]
-    rad = None if fr.rad is None else _children(_grid27(fr.rad), parent, child)
-    return _Fragments(org, half, _children(g, parent, child), rad, fr.depth + 1, nb)
-
-
-def _trilinear(corners: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Trilinear interpolation of (n, 8) corner values at local coordinates t (n, 3)."""
-    t = np.clip(t, 0.0, 1.0)
-    w = np.where(_OFF[None] > 0, t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)
-    return np.sum(w * corners, axis=1)
-
-
-# ----------------------------------------------------------------------------- darts
-
-
-def _launch(table, seeds, start: int):
-    slot, coin, xi, eta, u = K.draw_uniforms(
-        seeds, jnp.uint32(start & 0xFFFFFFFF), jnp.uint32(start >> 32), batch=_LANES
-    )
-    region = K.pick_regions(table.prob, table.alias, slot, coin, log2_slots=table.log2_slots)
-    row = K.gather_rows(table.cols, region)
-    pts, _, codes, _ = K.evaluate_batch(
-        row, region, xi, eta, u, weights=table.weights, density=None, normals=False
-    )
-    return codes, pts, region
-
-
-def _propose(table, seeds, start: int, total: int):
+def _table_darts(table, seeds, start: int, total: float):
     """Proposals ``start .. start + L - 1`` of a region table, ``L >= total`` a multiple
-    of ``_LANES`` (one compiled shape; the next launch is queued before the host
-    reads the last one).
+    of :data:`LANES` (one compiled shape).
 
-    Returns the lane-code counts (out of cell, rejected, accepted), the accepted
-    points (k, 3) float32 in the table's coordinates, their region indices, and L.
+    Returns the code counts (3,), the accepted points (k, 3) float32 in world
+    coordinates, their region indices (k,), and L.
     """
-    nl = max(1, -(-int(total) // _LANES))
-    counts = np.zeros(3, np.int64)
-    pts_l, reg_l = [], []
-    pending = _launch(table, seeds, start)
-    for i in range(nl):
-        ahead = _launch(table, seeds, start + (i + 1) * _LANES) if i + 1 < nl else None
-        codes, pts, region = pending
-        codes = K.to_numpy(codes)
-        idx = np.flatnonzero(codes == 2)
-        counts += np.bincount(codes, minlength=3)
-        pts_l.append(K.to_numpy(pts)[idx])
-        reg_l.append(K.to_numpy(region)[idx])
-        pending = ahead
-    return counts, np.concatenate(pts_l), np.concatenate(reg_l), nl * _LANES
+    lanes = max(1, -(-int(total) // LANES)) * LANES
+    prop = pipe.Proposals(pipe.TableRows.of(table), seeds, LANES, table.weights)
+    pts, _, reg, counts = pipe.collect(prop, start, lanes)
+    return counts, pts, reg, lanes
 
 
-def _propose_boxes(fr: _Fragments, weights: str, seeds, start: int, total: float, bounds=None):
-    """Face proposals on equal-size fragments (no region table; see ``K.box_rows``).
-
-    Returns like :func:`_propose`, with region = fragment index; lanes that made
-    no proposal are not counted.
-    """
-    n = fr.n
-    log2 = max(8, math.ceil(math.log2(n)))
-    cap = 1 << log2
-    vals = np.zeros((cap, 8), np.float32)
-    vals[:n] = fr.vals
-    size = np.ones((cap, 3), np.float32)
-    size[:n] = fr.size
-    h = fr.size[0]
-    area = np.array([h[1] * h[2], h[0] * h[2], h[0] * h[1]])
-    q = np.floor(np.cumsum(area)[:2] / area.sum() * 2.0**24) * 2.0**-24
-    p = np.diff(np.concatenate([[0.0], q, [1.0]]))
-    ratio = p / area
-    wmax = 1.0 if weights == "continuous" else 1.0 / K._STEP_THRESHOLD
-    if bounds is None:  # (tests pass others, as a negative control)
-        bounds = wmax * ratio / ratio.min() * (1 + 1e-6)
-    bounds = np.asarray(bounds, np.float32)
-    args = (jnp.asarray(vals), jnp.asarray(size), jnp.int32(n), jnp.asarray(q, jnp.float32))
-    bounds = jnp.asarray(bounds)
-
-    def launch(at):
-        slot, coin, xi, eta, u = K.draw_uniforms(
-            seeds, jnp.uint32(at & 0xFFFFFFFF), jnp.uint32(at >> 32), batch=_LANES
-        )
-        row, region = K.box_rows(*args[:3], slot, coin, args[3], bounds, log2_slots=log2)
-        pts, _, codes, _ = K.evaluate_batch(
-            row, region, xi, eta, u, weights=weights, density=None, normals=False
-        )
-        return codes, pts, region
-
-    nl = max(1, -(-int(total * cap / n) // _LANES))
-    counts = np.zeros(3, np.int64)
-    pts_l, reg_l = [], []
-    pending = launch(start)
-    for i in range(nl):
-        ahead = launch(start + (i + 1) * _LANES) if i + 1 < nl else None
-        codes, pts, region = pending
-        codes, region = K.to_numpy(codes), K.to_numpy(region)
-        counts += np.bincount(codes[region >= 0], minlength=3)
-        idx = np.flatnonzero(codes == 2)
-        pts_l.append(K.to_numpy(pts)[idx])
-        reg_l.append(region[idx])
-        pending = ahead
-    return counts, np.concatenate(pts_l), np.concatenate(reg_l), nl * _LANES
-
-
-# ----------------------------------------------------------------------------- radius fields
-
-
-def _radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> np.ndarray | None:
-    """(M, 8) world radii at the corners of the valid cells, clipped to [r, lam r]."""
-    if adaptive is None or adaptive is False:
-        return None
-    if adaptive is True:
-        raise TypeError(
-            "adaptive=True needs the volume for curvature: pass "
-            "adaptive=isojax.curvature_radius(vol, surf, radius, lam), a radius array "
-            "(M, 8) or a function of world points (n, 3) -> radii (normalised unit)"
-        )
-    org = K.to_numpy(surf.origin)[cells].astype(np.float64)
-    size = K.to_numpy(surf.size)[cells].astype(np.float64)
-    if callable(adaptive):
-        pts = (org[:, None, :] + size[:, None, :] * _OFF[None]).reshape(-1, 3)
-        vals = np.asarray(adaptive(pts), dtype=np.float64)
-        if vals.shape not in ((pts.shape[0],), (pts.shape[0], 1)):
-            raise ValueError(
-                f"the radius function returned shape {vals.shape} for {pts.shape[0]} points; "
-                "it must return one radius per point"
-            )
-        vals = vals.reshape(-1, 8)
-    else:
-        vals = np.asarray(adaptive, dtype=np.float64)
-        if vals.shape != (surf.num_cells, 8):
-            raise ValueError(
-                f"a radius array must have shape (M, 8) = ({surf.num_cells}, 8), one value per "
-                f"corner of each cell of the surface table; got {vals.shape}"
-            )
-        vals = vals[cells]
-    if not np.all(np.isfinite(vals)):
-        raise ValueError("the radius field has NaN or infinite values on the surface's cells")
-    if np.any(vals <= 0):
-        raise ValueError("the radius field must be positive")
-    return np.clip(vals * surf.scale, r_w, lam * r_w)
-
-
-def _vertex_curvature(vol, surf: Isosurface):
-    """Max |principal curvature| (world units) at the unique grid vertices of the cells.
-
-    Returns ``kappa`` (V,), ``ok`` (V,) (nonzero gradient), ``inv`` (M * 8,)
-    mapping each cell corner to its vertex, and the vertices' sorted linear grid indices (V,).
-    """
-    values = np.asarray(vol.values)
-    sp = np.asarray(vol.spacing, np.float64)
-    shape = np.array(values.shape)
-    org = K.to_numpy(surf.origin).astype(np.float64)
-    ijk0 = np.rint((org - np.asarray(vol.origin, np.float64)) / sp).astype(np.int64)
-    ijk = (ijk0[:, None, :] + _OFF[None].astype(np.int64)).reshape(-1, 3)
-    if np.any(ijk < 0) or np.any(ijk >= shape):
-        raise ValueError("the surface table does not belong to this volume (cells outside it)")
-    lin = np.ravel_multi_index(ijk.T, values.shape)
-    uniq, inv = np.unique(lin, return_inverse=True)
-    p = np.stack(np.unravel_index(uniq, values.shape), axis=1)
-
-    def at(d):
-        q = np.clip(p + np.asarray(d), 0, shape - 1)
-        return values[q[:, 0], q[:, 1], q[:, 2]].astype(np.float64)
-
-    f0 = at((0, 0, 0))
-    e = np.eye(3, dtype=np.int64)
-    g = np.stack([(at(e[a]) - at(-e[a])) / (2 * sp[a]) for a in range(3)], axis=1)
-    h = np.empty((p.shape[0], 3, 3))
-    for a in range(3):
-        h[:, a, a] = (at(e[a]) - 2 * f0 + at(-e[a])) / sp[a] ** 2
-        for b in range(a + 1, 3):
-            v = at(e[a] + e[b]) - at(e[a] - e[b]) - at(e[b] - e[a]) + at(-e[a] - e[b])
-            h[:, a, b] = h[:, b, a] = v / (4 * sp[a] * sp[b])
-    gn = np.linalg.norm(g, axis=1)
-    ok = gn > 0
-    n = np.where(ok[:, None], g / np.where(ok, gn, 1.0)[:, None], 0.0)
-    proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
-    s = proj @ h @ proj
-    kappa = np.where(ok, np.abs(np.linalg.eigvalsh(s)).max(axis=1) / np.where(ok, gn, 1.0), 0.0)
-    return kappa, ok, inv, uniq
-
-
-def curvature_radius(
-    vol,
-    surf: Isosurface,
-    radius: float,
-    lam: float = 8.0,
-    *,
-    quantile: float = 0.95,
-    grade: float | None = None,
-) -> np.ndarray:
-    """Curvature-driven radius field for adaptive sampling, (M, 8) in the normalised unit.
-
-    At each grid vertex of the surface's cells the maximal principal curvature
-    ``kappa`` of the level set through it is computed from central differences
-    of the volume (gradient ``g`` and Hessian ``H``: the eigenvalues of
-    ``P H P / |g|`` with ``P = I - n n^T``). The radius is ``r * kappa_q / kappa``
-    clipped to ``[r, lam r]``, where ``kappa_q`` is the ``quantile`` of
-    ``kappa`` over those vertices: the most curved ``1 - quantile`` get ``r``,
-    flatter parts up to ``lam r``. Pass it as ``poisson_disk(..., adaptive=...)``.
-
-    ``grade`` (optional, > 0) limits how fast the radius may grow: the field is
-    lowered to the largest one with ``r(x) <= r(y) + grade * |x - y|`` between
-    neighbouring grid vertices (a size-field gradation, as in mesh generation).
-    Curvature from noisy CT changes abruptly; a graded field keeps neighbouring
-    disks of similar size, which is what keeps the restricted Delaunay
-    triangles' angles away from 0 (e.g. ``grade=0.2``).
-
-    >>> import isojax
-    >>> vol = isojax.examples.torus(32)
-    >>> surf = isojax.isosurface(vol, 0.0)
-    >>> field = isojax.curvature_radius(vol, surf, 0.05, 4.0)
-    >>> field.shape == (surf.num_cells, 8), bool((field >= 0.05 - 1e-9).all())
-    (True, True)
-    """
-    r, lam = _check_radius(radius), _check_lam(lam)
-    if not 0 < quantile <= 1:
-        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
-    kappa, ok, inv, uniq = _vertex_curvature(vol, surf)
-    kappa = kappa * vol.scale  # per normalised unit
-    kq = float(np.quantile(kappa[ok], quantile)) if np.any(ok) else 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rad = np.where(kappa > 0, r * kq / kappa, lam * r)
-    rad = np.clip(np.nan_to_num(rad, nan=lam * r, posinf=lam * r), r, lam * r)
-    if grade is not None:
-        grade = float(grade)
-        if not (math.isfinite(grade) and grade > 0):
-            raise ValueError(
-                f"grade must be a positive number (radius growth per unit), got {grade}"
-            )
-        rad = _graded(rad, uniq, vol, grade)
-    return rad[inv].reshape(-1, 8)
-
-
-def _graded(rad, lin, vol, grade):
-    """Lower ``rad`` (at grid vertices ``lin``, sorted) until ``r_i <= r_j + grade d_ij``
-    for every pair of 26-neighbours in the set (d in the normalised unit): the largest
-    such field below ``rad`` (a shortest-path problem; Gauss-Seidel sweeps, forward and
-    backward, in numba, until nothing changes)."""
-    shape = np.asarray(vol.values.shape)
-    sp = np.asarray(vol.spacing, np.float64) / vol.scale
-    ijk = np.stack(np.unravel_index(lin, tuple(shape)), axis=1)
-    src, dst, step = [], [], []
-    for d in itertools.product((-1, 0, 1), repeat=3):
-        if d == (0, 0, 0):
-            continue
-        q = ijk + np.asarray(d)
-        inb = np.all((q >= 0) & (q < shape), axis=1)
-        ql = np.ravel_multi_index(tuple(np.clip(q, 0, shape - 1).T), tuple(shape))
-        j = np.minimum(np.searchsorted(lin, ql), lin.size - 1)
-        hit = inb & (lin[j] == ql)
-        src.append(np.flatnonzero(hit))
-        dst.append(j[hit])
-        step.append(np.full(int(hit.sum()), grade * float(np.linalg.norm(np.asarray(d) * sp))))
-    src, dst, step = np.concatenate(src), np.concatenate(dst), np.concatenate(step)
-    order = np.argsort(src, kind="stable")
-    return _relax(np.array(rad, np.float64), src[order], dst[order], step[order])
-
-
-@numba.njit(cache=True, nogil=True)
-def _relax(rad, src, dst, step):
-    n = src.size
-    changed = True
-    while changed:
-        changed = False
-        for k in range(n):  # forward
-            v = rad[dst[k]] + step[k]
-            if v < rad[src[k]]:
-                rad[src[k]] = v
-                changed = True
-        for k in range(n - 1, -1, -1):  # backward
-            v = rad[dst[k]] + step[k]
-            if v < rad[src[k]]:
-                rad[src[k]] = v
-                changed = True
-    return rad
-
-
-# ----------------------------------------------------------------------------- public API
-
-
-def _check_radius(radius) -> float:
-    if isinstance(radius, bool):
-        raise TypeError(f"radius must be a positive number, got {radius!r}")
-    try:
-        r = float(radius)
-    except (TypeError, ValueError) as e:
-        raise TypeError(f"radius must be a positive number, got {radius!r}") from e
-    if not (math.isfinite(r) and r > 0):
-        raise ValueError(f"radius must be a positive finite number (normalised unit), got {r}")
-    return r
-
-
-def _check_lam(lam) -> float:
-    try:
-        lam = float(lam)
-    except (TypeError, ValueError) as e:
-        raise TypeError(f"lam must be a number >= 1, got {lam!r}") from e
-    if not (math.isfinite(lam) and lam >= 1):
-        raise ValueError(f"lam must be a finite number >= 1 (radii lie in [r, lam r]), got {lam}")
-    return lam
-
-
-def _area_estimate(table, seeds, counts):
-    """Area from a pilot batch of the voxel table (its darts are kept, in order)."""
-    c, pts, reg, lanes = _propose(table, seeds, 0, 1)
-    counts += c
-    area = table.mass * pts.shape[0] / lanes
-    return area, (pts, reg, lanes)
+def _area_estimate(table, seeds):
+    """Area from a pilot batch of the voxel table; its darts are returned to be kept."""
+    counts, pts, reg, lanes = _table_darts(table, seeds, 0, 1)
+    return table.mass * pts.shape[0] / lanes, (counts, pts, reg, lanes)
 
 
 def poisson_disk(
@@ -811,9 +417,9 @@ def poisson_disk(
     >>> info.maximal, len(pd) > 50
     (True, True)
     """
-    key = _check_key(key)
-    _check_surface(surf)
-    tiles = _check_options(weights, regions, DEFAULT_TILES)
+    key = check_key(key)
+    check_surface(surf)
+    opts = TableOptions(weights, regions)
     sizes = K.to_numpy(surf.size)[K.to_numpy(surf.valid)]
     if sizes.size and np.any(sizes != sizes[0]):
         raise ValueError(
@@ -822,32 +428,77 @@ def poisson_disk(
         )
     if (radius is None) == (count is None):
         raise TypeError("give exactly one of radius=... or count=...")
-    lam = _check_lam(lam) if adaptive is not None and adaptive is not False else 1.0
+    lam = check_lam(lam) if adaptive is not None and adaptive is not False else 1.0
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
             raise ValueError(f"count must be a positive integer, got {count!r}")
-        return _count_mode(key, surf, int(count), adaptive, lam, weights, regions, tiles, progress)
-    r = _check_radius(radius)
-    return _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress)
+        return _count_mode(key, surf, int(count), adaptive, lam, opts, progress)
+    r = check_radius(radius)
+    return _poisson(key, surf, r, adaptive, lam, opts, progress)
 
 
-def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress, fixed=None):
-    """``fixed`` (k, 3) world points, uniform only: existing samples (of neighbouring
+class _Run:
+    """The state of one Poisson-disk run: the packing, the counts, the radius field."""
+
+    def __init__(self, surf, r, field, lam, seeds, progress, fixed):
+        self.surf, self.r_w, self.field, self.seeds, self.progress = (
+            surf,
+            r * surf.scale,
+            field,
+            seeds,
+            progress,
+        )
+        self.cells = np.flatnonzero(K.to_numpy(surf.valid))
+        self.lam = lam if field is not None else 1.0
+        self.pack = _Packing(self.r_w, self.lam)
+        if fixed is not None and len(fixed) and field is None:
+            self.pack.points = np.asarray(fixed, np.float64).reshape(-1, 3)
+            self.pack.radii = np.full(self.pack.points.shape[0], self.r_w)
+        self.nfixed = self.pack.points.shape[0]
+        self.counts = np.zeros(3, np.int64)  # out of cell, rejected, accepted by the sampler
+        self.conflicts = 0
+        self.start = 0  # next proposal number
+        self.chunk = 1 << 16  # darts resolved at a time (set from the expected count)
+        self.org = K.to_numpy(surf.origin).astype(np.float64)
+        self.size = K.to_numpy(surf.size).astype(np.float64)
+
+    def add(self, pts: np.ndarray, rad: np.ndarray) -> None:
+        """Throw darts ``pts`` (world, in proposal order) with radii ``rad``."""
+        got = self.pack.add(pts, rad, self.chunk)
+        self.conflicts += pts.shape[0] - got
+        if self.progress is not None:
+            self.progress(self.pack.points.shape[0])
+
+    def cell_radii(self, pts: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Radii of darts in rows ``rows`` of the valid cells (world points)."""
+        if self.field is None:
+            return np.full(pts.shape[0], self.r_w)
+        c = self.cells[rows]
+        t = (pts - self.org[c]) / self.size[c]
+        return np.clip(trilinear(self.field[rows], t), self.r_w, self.lam * self.r_w)
+
+    def fragment_radii(self, local: np.ndarray, frag: np.ndarray, fr: Fragments) -> np.ndarray:
+        """Radii of darts at fragment-local points ``local`` of fragments ``frag``."""
+        if fr.rad is None:
+            return np.full(local.shape[0], self.r_w)
+        t = local / fr.size[frag]
+        return np.clip(trilinear(fr.rad[frag], t), self.r_w, self.lam * self.r_w)
+
+
+def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
+    """Poisson-disk sampling after argument checks.
+
+    ``fixed`` (k, 3) world points, uniform only: existing samples (of neighbouring
     chunks, :func:`isojax.scale.poisson_disk`) that darts must not conflict with
-    and that cover fragments; they are not returned."""
+    and that cover fragments; they are not returned.
+    """
     t0 = time.perf_counter()
     r_w = r * surf.scale
-    valid = K.to_numpy(surf.valid)
-    cells = np.flatnonzero(valid)
-    field = _radius_field(adaptive, surf, r_w, lam, cells)
-    if field is None:
-        lam = 1.0
-    seeds = K.seeds_from_key(jax.random.fold_in(key, 0x9D5))
-    table = region_table(surf, weights=weights, regions=regions, tiles=tiles)
-    # region -> row of `cells` (the valid cells, in order)
-    cell_of_region = np.searchsorted(cells, table.cell)
-    counts = np.zeros(3, np.int64)
-    area, pilot = _area_estimate(table, seeds, counts)
+    cells = np.flatnonzero(K.to_numpy(surf.valid))
+    field = radius_field(adaptive, surf, r_w, lam, cells)
+    run = _Run(surf, r, field, lam, seeds_from_key(derive(key, Salt.POISSON)), progress, fixed)
+    table = table_for(surf, opts)
+    area, pilot = _area_estimate(table, run.seeds)
     # in the flat limit the adaptive count is at most the uniform one
     expect = RSA_DENSITY * area / (r_w * r_w)
     if expect * _BYTES_PER_POINT > 0.5 * ram_bytes():
@@ -856,101 +507,17 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress, fix
             f"{area / surf.scale**2:.3g} in normalised units), needing about "
             f"{expect * _BYTES_PER_POINT / 2**30:.1f} GiB: choose a larger radius"
         )
-    pack = _Packing(r_w, lam)
-    if fixed is not None and len(fixed) and field is None:
-        pack.points = np.asarray(fixed, np.float64).reshape(-1, 3)
-        pack.radii = np.full(pack.points.shape[0], r_w)
-    nfixed = pack.points.shape[0]
-    chunk = int(min(1 << 16, max(64, 2 * expect)))
-    ssize = K.to_numpy(surf.size).astype(np.float64)
-    sorg = K.to_numpy(surf.origin).astype(np.float64)
-
-    def radii_of(pts, rows, frag_org=None, frag_size=None, frag_rad=None):
-        if field is None:
-            return np.full(pts.shape[0], r_w)
-        if frag_rad is None:
-            c = cell_of_region[rows]
-            t = (pts - sorg[cells[c]]) / ssize[cells[c]]
-            return np.clip(_trilinear(field[c], t), r_w, lam * r_w)
-        return np.clip(_trilinear(frag_rad[rows], pts / frag_size[rows]), r_w, lam * r_w)
-
-    conflicts = 0
-
-    def add(pts, rad):
-        nonlocal conflicts
-        got = pack.add(pts, rad, chunk)
-        conflicts += pts.shape[0] - got
-        if progress is not None:
-            progress(pack.points.shape[0])
-
-    # 1. initial darts: unbiased surface points from the voxel table, in proposal order
-    target = max(64.0, _INITIAL_DARTS * expect)
-    pts, reg, start = pilot
-    acc_rate = max(pts.shape[0], 1) / start
-    darts = pts.shape[0]
-    add(pts.astype(np.float64), radii_of(pts.astype(np.float64), reg))
-    while darts < target:
-        c, pts, reg, lanes = _propose(table, seeds, start, min(expect, target - darts) / acc_rate)
-        counts += c
-        start += lanes
-        darts += pts.shape[0]
-        pts = pts.astype(np.float64)
-        add(pts, radii_of(pts, reg))
-
-    # 2. gap filling on fragments
-    fr = _Fragments(
-        sorg[cells],
-        ssize[cells],
-        K.to_numpy(surf.corners)[cells].astype(np.float64) - float(surf.level),
-        field,
-        0,
-    )
-    # start at the depth where one disk can cover a fragment
-    diag = float(np.sqrt(np.sum(ssize[cells[0]] ** 2))) if cells.size else 0.0
-    depth0 = max(0, math.ceil(math.log2(max(diag / r_w, 1.0))))
-
-    def prune(fr):
-        """Drop the fragments one disk covers (uniform: look up their samples anew)."""
-        if field is not None:
-            return fr.take(~pack.covered_all(fr.org, fr.size, fr.rlo()))
-        fr = dataclasses.replace(fr, nb=pack.near(fr.org, fr.size))
-        return fr.take(~pack.covered(fr.org, fr.size, fr.nb))
-
-    def split(fr):
-        """Children that meet the surface and are not covered."""
-        if field is not None:
-            return prune(_split(fr))
-        lim = r_w * r_w * (1 - _EPS)
-        vals, org, size, nb, _ = split_uniform(fr.vals, fr.org, fr.size, fr.nb, pack.ext, lim)
-        return _Fragments(org, size, vals, None, fr.depth + 1, nb)
-
-    fr = prune(fr)
-    while fr.n and fr.depth < depth0:
-        # fresh nearest samples per level: a voxel's are poor ones for its far sub-boxes
-        fr = prune(split(fr))
-    history = [fr.n]
-    iterations = 0
-    max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
-    while fr.n and fr.depth < _MAX_DEPTH and fr.n <= max_fragments:
-        iterations += 1
-        c, pts, frag, lanes = _propose_boxes(fr, weights, seeds, start, _DARTS_PER_FRAGMENT * fr.n)
-        counts += c
-        start += lanes
-        world = fr.org[frag] + pts.astype(np.float64)
-        add(world, radii_of(pts.astype(np.float64), frag, fr.org, fr.size, fr.rad))
-        fr = prune(fr)
-        if not fr.n:
-            history.append(0)
-            break
-        fr = split(fr)
-        history.append(fr.n)
-    n = pack.points.shape[0] - nfixed
+    run.chunk = int(min(1 << 16, max(64, 2 * expect)))
+    _initial_darts(run, table, pilot, expect)
+    fr, history, iterations = _gap_fill(run, opts.weights, expect)
+    n = run.pack.points.shape[0] - run.nfixed
+    counts = run.counts
     info = PoissonDiskInfo(
         count=n,
         proposals=int(counts.sum()),
         out_of_cell=int(counts[0]),
         rejected=int(counts[1]),
-        conflicts=int(conflicts),
+        conflicts=int(run.conflicts),
         accepted=n,
         iterations=iterations,
         fragments=tuple(history),
@@ -963,22 +530,102 @@ def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress, fix
     if field is not None:
         full_field = np.zeros((surf.num_cells, 8))
         full_field[cells] = field
-    pd = PoissonDisk(pack.points[nfixed:], pack.radii[nfixed:], r, lam, surf.scale, full_field)
+    pack = run.pack
+    pd = PoissonDisk(
+        pack.points[run.nfixed :], pack.radii[run.nfixed :], r, run.lam, surf.scale, full_field
+    )
     return pd, info
 
 
-def _count_mode(key, surf, count, adaptive, lam, weights, regions, tiles, progress):
+def _initial_darts(run: _Run, table, pilot, expect: float) -> None:
+    """Unbiased surface points from the voxel table, in proposal order, as darts."""
+    # region -> row of the valid cells (in order)
+    cell_of_region = np.searchsorted(run.cells, table.cell)
+    target = max(64.0, _INITIAL_DARTS * expect)
+    counts, pts, reg, run.start = pilot
+    run.counts += counts
+    acc_rate = max(pts.shape[0], 1) / run.start
+    darts = pts.shape[0]
+    pts = pts.astype(np.float64)
+    run.add(pts, run.cell_radii(pts, cell_of_region[reg]))
+    while darts < target:
+        c, pts, reg, lanes = _table_darts(
+            table, run.seeds, run.start, min(expect, target - darts) / acc_rate
+        )
+        run.counts += c
+        run.start += lanes
+        darts += pts.shape[0]
+        pts = pts.astype(np.float64)
+        run.add(pts, run.cell_radii(pts, cell_of_region[reg]))
+
+
+def _prune(run: _Run, fr: Fragments) -> Fragments:
+    """Drop the fragments one disk covers (uniform: look up their samples anew)."""
+    if fr.rad is not None:
+        return fr.take(~run.pack.covered_all(fr.org, fr.size, fr.rlo()))
+    fr = dataclasses.replace(fr, nb=run.pack.near(fr.org, fr.size))
+    return fr.take(~run.pack.covered(fr.org, fr.size, fr.nb))
+
+
+def _split_live(run: _Run, fr: Fragments) -> Fragments:
+    """Children that meet the surface and are not covered."""
+    if fr.rad is not None:
+        return _prune(run, split(fr))
+    lim = run.r_w * run.r_w * (1 - _EPS)
+    vals, org, size, nb, _ = split_uniform(fr.vals, fr.org, fr.size, fr.nb, run.pack.ext, lim)
+    return Fragments(org, size, vals, None, fr.depth + 1, nb)
+
+
+def _gap_fill(run: _Run, weights: str, expect: float):
+    """Darts into the uncovered fragments, then split them, until none is left.
+
+    Returns the fragments left (none when maximal), the fragment counts per
+    iteration (Fig. 8) and the number of iterations.
+    """
+    c = run.cells
+    surf = run.surf
+    corners = K.to_numpy(surf.corners)[c].astype(np.float64) - float(surf.level)
+    fr = Fragments(run.org[c], run.size[c], corners, run.field, 0)
+    # start at the depth where one disk can cover a fragment
+    diag = float(np.sqrt(np.sum(run.size[c[0]] ** 2))) if c.size else 0.0
+    depth0 = max(0, math.ceil(math.log2(max(diag / run.r_w, 1.0))))
+    fr = _prune(run, fr)
+    while fr.n and fr.depth < depth0:
+        # fresh nearest samples per level: a voxel's are poor ones for its far sub-boxes
+        fr = _prune(run, _split_live(run, fr))
+    history = [fr.n]
+    iterations = 0
+    max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
+    while fr.n and fr.depth < _MAX_DEPTH and fr.n <= max_fragments:
+        iterations += 1
+        bounds = pipe.box_bounds(fr.size[0], weights)
+        counts, pts, frag, lanes = box_darts(
+            fr, bounds, weights, run.seeds, run.start, _DARTS_PER_FRAGMENT * fr.n
+        )
+        run.counts += counts
+        run.start += lanes
+        local = pts.astype(np.float64)
+        run.add(fr.org[frag] + local, run.fragment_radii(local, frag, fr))
+        fr = _prune(run, fr)
+        if not fr.n:
+            history.append(0)
+            break
+        fr = _split_live(run, fr)
+        history.append(fr.n)
+    return fr, history, iterations
+
+
+def _count_mode(key, surf, count, adaptive, lam, opts, progress):
     """Search the radius whose maximal sampling has ``count`` points within 1 %."""
     t0 = time.perf_counter()
     tol = max(1, math.ceil(0.01 * count))
-    table = region_table(surf, weights=weights, regions=regions, tiles=tiles)
-    seeds = K.seeds_from_key(jax.random.fold_in(key, 0xC0))
-    area, _ = _area_estimate(table, seeds, np.zeros(3, np.int64))
+    table = table_for(surf, opts)
+    area, _ = _area_estimate(table, seeds_from_key(derive(key, Salt.POISSON_COUNT)))
     r = math.sqrt(RSA_DENSITY * area / count) / surf.scale
     lo = hi = None  # radii known to give too many / too few points
     best = None
     for _ in range(16):
-        pd, info = _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress)
+        pd, info = _poisson(key, surf, r, adaptive, lam, opts, progress)
         n = info.count
         if best is None or abs(n - count) < abs(best[1].count - count):
             best = (pd, info)
@@ -1013,17 +660,17 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
     >>> isojax.coverage(jax.random.key(1), pd, surf, n=100_000).ratio <= 1.0
     True
     """
-    key = _check_key(key)
-    _check_surface(surf)
+    key = check_key(key)
+    check_surface(surf)
     if not isinstance(pd, PoissonDisk):
         raise TypeError(f"expected a PoissonDisk from isojax.poisson_disk, got {type(pd).__name__}")
     if not len(pd):
         raise ValueError("the Poisson-disk set is empty")
-    table = region_table(surf)
-    seeds = K.seeds_from_key(key)
+    table = table_for(surf, TableOptions())
+    seeds = seeds_from_key(key)
     pts_l, reg_l, got, start = [], [], 0, 0
     while got < n:
-        _, pts, reg, lanes = _propose(table, seeds, start, min(1.5 * (n - got), 1 << 21))
+        _, pts, reg, lanes = _table_darts(table, seeds, start, min(1.5 * (n - got), 1 << 21))
         start += lanes
         pts_l.append(pts.astype(np.float64))
         reg_l.append(reg)
@@ -1039,7 +686,7 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         c = table.cell[reg]
         org = K.to_numpy(surf.origin)[c].astype(np.float64)
         size = K.to_numpy(surf.size)[c].astype(np.float64)
-        rx = _trilinear(pd.field[c], (x - org) / size)
+        rx = trilinear(pd.field[c], (x - org) / size)
         # the conflict rule: covered by q iff |x - q| < max(r(x), r(q)); try the
         # nearest few samples of each radius class (an upper bound of the ratio)
         ratio = d / np.maximum(rx, pd.radii[j])

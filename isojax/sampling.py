@@ -7,7 +7,7 @@ and a uniform ``U`` satisfies ``U bound < phi_t / |n_t| * density``. Each
 accepted point then has density ``density(p) / W`` with respect to area, where
 ``W = sum(area x bound)`` over all regions, whichever cell or chart produced it:
 the weights ``phi_t`` of the three charts sum to one at every point. See
-DESIGN §2 and the module docstring of :mod:`isojax._kernels`.
+docs/design.md §2 and the module docstring of :mod:`isojax._kernels`.
 """
 
 from __future__ import annotations
@@ -25,10 +25,31 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _kernels as K
+from . import _pipeline as pipe
 from ._alias import alias_table
+from ._info import Fractions
+from ._streams import Salt, numpy_rng, seeds_from_key
+from ._validate import (
+    check_density,
+    check_density_values,
+    check_key,
+    check_n,
+    check_options,
+    check_surface,
+)
 from .surface import EmptySurfaceError, Isosurface
 
-__all__ = ["sample", "sample_with_normals", "SampleInfo", "region_table", "RegionTable"]
+__all__ = [
+    "sample",
+    "sample_with_normals",
+    "sample_sharded",
+    "use_all_cores",
+    "SampleInfo",
+    "region_table",
+    "RegionTable",
+    "TableOptions",
+    "SampleOptions",
+]
 
 DEFAULT_REGIONS = "bbox"
 DEFAULT_TILES = 3
@@ -36,7 +57,16 @@ _CHUNK_CELLS = 1 << 14
 _MAX_BATCH = 1 << 24
 
 
-class SampleInfo(NamedTuple):
+class _SampleCounts(NamedTuple):
+    proposals: int
+    out_of_cell: int
+    rejected: int
+    accepted: int
+    regions: int
+    proposal_mass: float
+
+
+class SampleInfo(Fractions, _SampleCounts):
     """Counts of one sampling run (the paper's Table 1 columns).
 
     ``proposals = out_of_cell + rejected + accepted``. In i.i.d. mode the counts
@@ -45,24 +75,38 @@ class SampleInfo(NamedTuple):
     ``W * accepted / proposals`` (density 1).
     """
 
-    proposals: int
-    out_of_cell: int
-    rejected: int
-    accepted: int
-    regions: int
-    proposal_mass: float
+    __slots__ = ()
 
-    @property
-    def acceptance(self) -> float:
-        return self.accepted / max(self.proposals, 1)
 
-    @property
-    def out_of_cell_fraction(self) -> float:
-        return self.out_of_cell / max(self.proposals, 1)
+@dataclasses.dataclass(frozen=True)
+class TableOptions:
+    """How proposal regions are made (see :func:`region_table`); hashable, checked."""
 
-    @property
-    def rejected_fraction(self) -> float:
-        return self.rejected / max(self.proposals, 1)
+    weights: str = "continuous"
+    regions: str = DEFAULT_REGIONS
+    tiles: int = DEFAULT_TILES
+
+    def __post_init__(self):
+        # tiles only matter for regions="tiles": normalise, so equal tables share a cache slot
+        object.__setattr__(self, "tiles", check_options(self.weights, self.regions, self.tiles))
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleOptions:
+    """The options of one :func:`sample` call (checked), as one object."""
+
+    table: TableOptions = TableOptions()
+    density: Callable | None = None
+    mode: str = "iid"
+    batch_size: int = 1 << 20
+
+    def __post_init__(self):
+        check_density(self.density)
+        if self.mode not in ("iid", "stratified"):
+            raise ValueError(f"mode must be 'iid' or 'stratified', got {self.mode!r}")
+        b = self.batch_size
+        if isinstance(b, bool) or not isinstance(b, int | np.integer) or b < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {b!r}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -92,33 +136,6 @@ class RegionTable:
 _TABLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _check_options(weights: str, regions: str, tiles: int) -> int:
-    if weights not in K.WEIGHTS:
-        raise ValueError(f"weights must be one of {K.WEIGHTS}, got {weights!r}")
-    if regions not in K.REGIONS:
-        raise ValueError(f"regions must be one of {K.REGIONS}, got {regions!r}")
-    if isinstance(tiles, bool) or not isinstance(tiles, int | np.integer) or not 1 <= tiles <= 16:
-        raise ValueError(f"tiles must be an integer in [1, 16], got {tiles!r}")
-    return int(tiles) if regions == "tiles" else 1
-
-
-def _check_surface(surf) -> None:
-    if not isinstance(surf, Isosurface):
-        raise TypeError(f"expected an isojax.Isosurface, got {type(surf).__name__}")
-    if isinstance(surf.corners, jax.core.Tracer):
-        raise TypeError(
-            "sample() draws a data-dependent number of proposals and cannot run under "
-            "jit/vmap; use isojax.integrate for traced surfaces"
-        )
-    if bool(surf.overflow):
-        raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
-    if surf.is_empty:
-        raise EmptySurfaceError(
-            f"the isosurface F = {float(surf.level):g} has no boundary cells (the level is "
-            "outside the volume's value range, or the volume is constant): nothing to sample"
-        )
-
-
 def region_table(
     surf: Isosurface,
     *,
@@ -134,30 +151,26 @@ def region_table(
     that can meet the surface (corner test); the last two use a per-region
     bound of the rejection density from the gradient's range over the region.
     """
-    _check_surface(surf)
-    tiles = _check_options(weights, regions, tiles)
-    key = (weights, regions, tiles)
+    return table_for(surf, TableOptions(weights, regions, tiles))
+
+
+def table_for(surf: Isosurface, opts: TableOptions) -> RegionTable:
+    """:func:`region_table` with the options as one object."""
+    check_surface(surf)
     cache = _TABLES.setdefault(surf, {})
-    if key in cache:
-        return cache[key]
-
-    table = build_table(
-        K.to_numpy(surf.corners),
-        K.to_numpy(surf.origin),
-        K.to_numpy(surf.size),
-        float(surf.level),
-        K.to_numpy(surf.valid),
-        weights=weights,
-        regions=regions,
-        tiles=tiles,
-    )
-    cache[key] = table
-    return table
+    if opts not in cache:
+        cache[opts] = build_table(
+            K.to_numpy(surf.corners),
+            K.to_numpy(surf.origin),
+            K.to_numpy(surf.size),
+            float(surf.level),
+            K.to_numpy(surf.valid),
+            opts,
+        )
+    return cache[opts]
 
 
-def build_table(
-    corners, origin, size, level, valid=None, *, weights, regions, tiles
-) -> RegionTable:
+def build_table(corners, origin, size, level, valid, opts: TableOptions) -> RegionTable:
     """Region table of any list of trilinear boxes (numpy arrays, as in an Isosurface).
 
     ``valid=None``: all rows.
@@ -166,7 +179,7 @@ def build_table(
     m = corners.shape[0]
     if valid is None:
         valid = np.ones(m, bool)
-    per_cell = 3 * (tiles * tiles if regions == "tiles" else 1)
+    per_cell = 3 * opts.tiles * opts.tiles
     chunk = min(_CHUNK_CELLS, 1 << max(0, math.ceil(math.log2(max(m, 1)))))
 
     def take(x, fill, i0, i1):
@@ -184,9 +197,9 @@ def build_table(
             take(size, 1.0, i0, i1),
             jnp.float32(level),
             take(valid, False, i0, i1),
-            regions=regions,
-            tiles=tiles,
-            weights=weights,
+            regions=opts.regions,
+            tiles=opts.tiles,
+            weights=opts.weights,
         )
         launched.append((i0, rows, weight))
     rows_l, weight_l, cell_l = [], [], []
@@ -213,72 +226,14 @@ def build_table(
         prob=jnp.asarray(prob),
         alias=jnp.asarray(alias),
         log2_slots=log2,
-        weights=weights,
-        regions=regions,
-        tiles=tiles,
+        weights=opts.weights,
+        regions=opts.regions,
+        tiles=opts.tiles,
     )
 
 
-def _check_key(key) -> jax.Array:
-    if not isinstance(key, jax.Array):
-        raise TypeError(
-            f"key must be a JAX PRNG key (jax.random.key(seed)), got {type(key).__name__}"
-        )
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if key.shape != ():
-            raise ValueError(f"expected a single key, got a key array of shape {key.shape}")
-        return key
-    if key.dtype == jnp.uint32 and key.shape == (2,):  # legacy jax.random.PRNGKey
-        return jax.random.wrap_key_data(key)
-    raise TypeError("key must be a JAX PRNG key, e.g. jax.random.key(0)")
-
-
-def ram_bytes() -> int:
-    """Physical memory of this machine (1 TiB if the OS will not say)."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 1 << 40
-
-
-def _check_n(n, what="n") -> int:
-    if isinstance(n, bool) or not isinstance(n, int | np.integer):
-        raise TypeError(f"{what} must be a positive integer, got {n!r}")
-    n = int(n)
-    if n <= 0:
-        raise ValueError(f"{what} must be a positive integer, got {n}")
-    need = n * 3 * 4 * 2
-    ram = ram_bytes()
-    if need > 0.5 * ram:
-        raise ValueError(
-            f"{what}={n} points need about {need / 2**30:.1f} GiB, more than half of this "
-            f"machine's {ram / 2**30:.1f} GiB: ask for fewer or sample in pieces"
-        )
-    return n
-
-
-def _check_density(density):
-    if density is not None and not callable(density):
-        raise TypeError("density must be a function p -> value in [0, 1] of a point p (3,)")
-    return density
-
-
-def _check_phi(phi, codes) -> None:
-    """Raise if the density left [0, 1] at a point on the surface."""
-    if isinstance(phi, tuple):
-        return
-    v = K.to_numpy(phi)[codes > 0]
-    if not np.all((v >= 0) & (v <= 1)):
-        bad = v[~((v >= 0) & (v <= 1))][0]
-        raise ValueError(
-            f"density returned {float(bad):g} on the surface, outside [0, 1]: scale it into "
-            "[0, 1], e.g. density=lambda p: f(p) / f_max"
-        )
-
-
-def _rng_from_key(key, salt: int) -> np.random.Generator:
-    data = np.asarray(jax.random.key_data(jax.random.fold_in(key, salt)), dtype=np.uint32)
-    return np.random.default_rng(data.tolist())
+def _options(density, mode, weights, regions, tiles, batch_size) -> SampleOptions:
+    return SampleOptions(TableOptions(weights, regions, tiles), density, mode, batch_size)
 
 
 def sample_with_normals(
@@ -295,7 +250,8 @@ def sample_with_normals(
     progress: Callable[[int], None] | None = None,
 ):
     """Like :func:`sample`, also returning unit normals ``(n, 3)`` (gradient direction)."""
-    return _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, True)
+    opts = _options(density, mode, weights, regions, tiles, batch_size)
+    return _sample(key, surf, n, opts, normals=True, progress=progress)
 
 
 def sample(
@@ -363,96 +319,96 @@ def sample(
     >>> pts.shape, info.accepted
     ((1000, 3), 1000)
     """
-    pts, _, info = _sample(
-        key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, False
-    )
+    opts = _options(density, mode, weights, regions, tiles, batch_size)
+    pts, _, info = _sample(key, surf, n, opts, normals=False, progress=progress)
     return pts, info
 
 
-def _sample(
-    key,
-    surf,
-    n,
-    density,
-    mode,
-    weights,
-    regions,
-    tiles,
-    batch_size,
-    progress,
-    normals,
-    *,
-    sharding=None,
-):
-    key = _check_key(key)
-    n = _check_n(n)
-    density = _check_density(density)
-    if mode not in ("iid", "stratified"):
-        raise ValueError(f"mode must be 'iid' or 'stratified', got {mode!r}")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    table = region_table(surf, weights=weights, regions=regions, tiles=tiles)
-    seeds = K.seeds_from_key(key)
-    if mode == "stratified":
-        return _stratified(key, table, seeds, n, density, batch_size, progress, normals)
-    batch = min(_pow2_batch(batch_size), _pow2_batch(2 * n + 1024))
-    draw, prob, alias, cols = K.draw_uniforms, table.prob, table.alias, table.cols
-    if sharding is not None:  # (lanes, replicated): isojax.scale.sample_sharded
+def _sample(key, surf, n, opts: SampleOptions, *, normals, progress=None, sharding=None):
+    """Sampling after argument checks: ``(points, normals or None, info)``.
+
+    ``sharding``: ``(lanes, replicated)`` shardings (:func:`sample_sharded`).
+    """
+    key = check_key(key)
+    n = check_n(n)
+    table = table_for(surf, opts.table)
+    seeds = seeds_from_key(key)
+    if opts.mode == "stratified":
+        return _stratified(key, table, seeds, n, opts, progress, normals)
+    batch = min(_pow2_batch(opts.batch_size), _pow2_batch(2 * n + 1024))
+    draw, rows = K.draw_uniforms, pipe.TableRows.of(table)
+    if sharding is not None:
         draw = _sharded_draw(sharding[0])
-        prob, alias, cols, seeds = jax.device_put((prob, alias, cols, seeds), sharding[1])
+        rows = pipe.TableRows.of(table, sharding[1])
+        seeds = jax.device_put(seeds, sharding[1])
+    prop = pipe.Proposals(rows, seeds, batch, table.weights, opts.density, normals, draw)
     out = np.empty((n, 3), np.float32)
     out_n = np.empty((n, 3), np.float32) if normals else None
     counts = np.zeros(3, np.int64)
-    got, start = 0, 0
+    got = 0
 
-    def launch(start):
-        slot, coin, xi, eta, u = draw(
-            seeds, jnp.uint32(start & 0xFFFFFFFF), jnp.uint32(start >> 32), batch=batch
-        )
-        region = K.pick_regions(prob, alias, slot, coin, log2_slots=table.log2_slots)
-        row = K.gather_rows(cols, region)
-        return K.evaluate_batch(
-            row, region, xi, eta, u, weights=weights, density=density, normals=normals
-        )
+    def ahead() -> bool:
+        # dispatch ahead unless this batch alone will very likely finish the job
+        rate = max(counts[2] / max(counts.sum(), 1), 1e-3) if counts.sum() else 0.25
+        return (n - got) > 0.8 * rate * batch
 
-    rate = 0.25  # running acceptance estimate, for deciding whether to dispatch ahead
-    pending = launch(start)
-    while got < n:
-        # dispatch the next batch before the host work on this one (JAX runs it
-        # asynchronously), unless this batch alone will very likely finish the job
-        ahead = launch(start + batch) if (n - got) > 0.8 * rate * batch else None
-        pts, nrm, codes, phi = pending
-        codes = K.to_numpy(codes)
-        _check_phi(phi, codes)
-        idx = np.flatnonzero(codes == 2)
-        take = min(idx.size, n - got)
-        if take < idx.size or got + take == n:
-            # count only up to the proposal that gave the n-th point
-            codes = codes[: int(idx[take - 1]) + 1]
-            idx = idx[:take]
-        _take_rows(out, got, pts, idx)
+    for b in pipe.batches(prop, 0, ahead=ahead):
+        idx, c = pipe.tally(b.codes, limit=n - got)
+        pipe.take(b.points, idx, out[got : got + idx.size])
         if normals:
-            _take_rows(out_n, got, nrm, idx)
-        counts += np.bincount(codes, minlength=3)
-        got += take
-        start += batch
-        rate = max(counts[2] / max(counts.sum(), 1), 1e-3)
+            pipe.take(b.normals, idx, out_n[got : got + idx.size])
+        counts += c
+        got += idx.size
         if progress is not None:
             progress(got)
-        if got == 0 and start >= 64 * batch:
+        if got == n:
+            break
+        if got == 0 and b.start + batch >= 64 * batch:
             raise ValueError(
-                f"no point was accepted in {start} proposals: the density is (almost) "
-                "zero on the whole surface"
+                f"no point was accepted in {b.start + batch} proposals: the density is "
+                "(almost) zero on the whole surface"
             )
-        pending = ahead if ahead is not None else (launch(start) if got < n else None)
-    info = _info(counts, table)
-    return out, out_n, info
+    return out, out_n, _info(counts, table)
 
 
-@functools.lru_cache(maxsize=8)
-def _sharded_draw(lanes):
-    """:func:`K.draw_uniforms` with its outputs split over devices (lane i: the same bits)."""
-    return jax.jit(K.draw_uniforms.__wrapped__, static_argnames=("batch",), out_shardings=lanes)
+def _stratified(key, table, seeds, n, opts, progress, normals):
+    rng = numpy_rng(key, Salt.STRATIFIED_ROUNDING)
+    q = n * table.weight / table.weight.sum()
+    counts_r = np.floor(q).astype(np.int64)
+    counts_r += rng.random(q.shape[0]) < (q - counts_r)
+    region = np.repeat(np.arange(table.size, dtype=np.int32), counts_r)
+    total = region.size
+    chunk = _pow2_batch(opts.batch_size)
+    pts_l, nrm_l = [], []
+    counts = np.zeros(3, np.int64)
+    for s in range(0, total, chunk):
+        part = region[s : s + chunk]
+        if part.size < chunk:
+            part = np.concatenate([part, np.full(chunk - part.size, -1, np.int32)])
+        xi, eta, u = K.draw_given(seeds, jnp.uint32(s & 0xFFFFFFFF), batch=chunk)
+        part = jnp.asarray(part)
+        point, normal, codes, phi = K.evaluate_batch(
+            K.gather_rows(table.cols, part),
+            part,
+            xi,
+            eta,
+            u,
+            weights=table.weights,
+            density=opts.density,
+            normals=normals,
+        )
+        b = pipe.Batch(s, K.to_numpy(codes), point, normal, part)
+        check_density_values(phi, b.codes)
+        idx, c = pipe.tally(b.codes, lanes=min(chunk, total - s))
+        pts_l.append(pipe.take(b.points, idx))
+        if normals:
+            nrm_l.append(pipe.take(b.normals, idx))
+        counts += c
+        if progress is not None:
+            progress(int(counts[2]))
+    pts = np.concatenate(pts_l) if pts_l else np.zeros((0, 3), np.float32)
+    nrm = (np.concatenate(nrm_l) if nrm_l else np.zeros((0, 3), np.float32)) if normals else None
+    return pts, nrm, _info(counts, table)
 
 
 def _pow2_batch(size: int) -> int:
@@ -471,47 +427,73 @@ def _info(counts, table) -> SampleInfo:
     )
 
 
-def _take_rows(out, at, rows, idx):
-    np.take(K.to_numpy(rows), idx, axis=0, out=out[at : at + idx.size])
+# ----------------------------------------------------------------------------- multi-core
 
 
-def _stratified(key, table, seeds, n, density, batch_size, progress, normals):
-    rng = _rng_from_key(key, 0x5747)
-    q = n * table.weight / table.weight.sum()
-    counts_r = np.floor(q).astype(np.int64)
-    counts_r += rng.random(q.shape[0]) < (q - counts_r)
-    region = np.repeat(np.arange(table.size, dtype=np.int32), counts_r)
-    total = region.size
-    chunk = _pow2_batch(batch_size)
-    pts_l, nrm_l = [], []
-    counts = np.zeros(3, np.int64)
-    for s in range(0, total, chunk):
-        part = region[s : s + chunk]
-        if part.size < chunk:
-            part = np.concatenate([part, np.full(chunk - part.size, -1, np.int32)])
-        xi, eta, u = K.draw_given(seeds, jnp.uint32(s & 0xFFFFFFFF), batch=chunk)
-        part = jnp.asarray(part)
-        point, normal, codes, phi = K.evaluate_batch(
-            K.gather_rows(table.cols, part),
-            part,
-            xi,
-            eta,
-            u,
-            weights=table.weights,
-            density=density,
-            normals=normals,
+def use_all_cores(count: int | None = None) -> int:
+    """Ask XLA for ``count`` CPU devices (default: the cores this process may use).
+
+    Must run before JAX initialises its backend (before the first array is
+    made); raises ``RuntimeError`` afterwards. Returns the device count asked
+    for. Equivalent to ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+    or ``jax.config.update("jax_num_cpu_devices", N)``. Needed only for
+    :func:`sample_sharded`; XLA's own threads already use every core for one
+    device (see ``docs/scale.md`` for when sharding helps).
+    """
+    from jax._src import xla_bridge
+
+    if count is None:
+        count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    count = int(count)
+    if count < 1:
+        raise ValueError(f"count must be a positive integer, got {count}")
+    if xla_bridge.backends_are_initialized():
+        if len(jax.devices("cpu")) == count:
+            return count
+        raise RuntimeError(
+            "JAX has already started its CPU backend with "
+            f"{len(jax.devices('cpu'))} device(s); call isojax.scale.use_all_cores() "
+            "before any JAX computation (or set XLA_FLAGS="
+            f"--xla_force_host_platform_device_count={count} before starting Python)"
         )
-        codes = K.to_numpy(codes)
-        _check_phi(phi, codes)
-        codes = codes[: min(chunk, total - s)]
-        idx = np.flatnonzero(codes == 2)
-        pts_l.append(K.to_numpy(point)[idx])
-        if normals:
-            nrm_l.append(K.to_numpy(normal)[idx])
-        counts += np.bincount(codes, minlength=3)
-        if progress is not None:
-            progress(int(counts[2]))
-    pts = np.concatenate(pts_l) if pts_l else np.zeros((0, 3), np.float32)
-    nrm = (np.concatenate(nrm_l) if nrm_l else np.zeros((0, 3), np.float32)) if normals else None
-    info = _info(counts, table)
-    return pts, nrm, info
+    jax.config.update("jax_num_cpu_devices", count)
+    return count
+
+
+def sample_sharded(
+    key: jax.Array,
+    surf: Isosurface,
+    n: int,
+    *,
+    devices=None,
+    density: Callable | None = None,
+    weights: str = "continuous",
+    regions: str = DEFAULT_REGIONS,
+    tiles: int = DEFAULT_TILES,
+    batch_size: int = 1 << 20,
+    progress: Callable[[int], None] | None = None,
+):
+    """:func:`sample` (i.i.d.) with every batch's proposals split over several devices.
+
+    ``devices`` defaults to all CPU devices (see :func:`use_all_cores`). The
+    points are bit-identical to ``isojax.sample(key, surf, n, ...)`` for any
+    number of devices: proposal ``j`` depends only on the key and ``j``.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(jax.devices("cpu") if devices is None else devices)
+    if not devices:
+        raise ValueError("devices must name at least one device")
+    # batches are powers of two: use the largest power-of-two number of devices
+    devices = devices[: 1 << (len(devices).bit_length() - 1)]
+    mesh = Mesh(np.array(devices), ("lanes",))
+    sharding = (NamedSharding(mesh, PartitionSpec("lanes")), NamedSharding(mesh, PartitionSpec()))
+    opts = _options(density, "iid", weights, regions, tiles, batch_size)
+    pts, _, info = _sample(key, surf, n, opts, normals=False, progress=progress, sharding=sharding)
+    return pts, info
+
+
+@functools.lru_cache(maxsize=8)
+def _sharded_draw(lanes):
+    """:func:`K.draw_uniforms` with its outputs split over devices (lane i: the same bits)."""
+    return jax.jit(K.draw_uniforms.__wrapped__, static_argnames=("batch",), out_shardings=lanes)

@@ -40,10 +40,10 @@ else threads. Nothing here depends on the scheduler or the order in which
 chunks run; results depend on the key and on the chunk grid (see
 ``docs/scale.md``).
 
-Multi-core on one machine: :func:`use_all_cores` asks XLA for one CPU device
-per core (before JAX starts its backend), and :func:`sample_sharded` spreads a
-batch's proposals over those devices. Proposal ``j`` depends only on the key
-and ``j``, so the points are bit-identical for any device count.
+The chunked volumes themselves (:class:`ChunkedVolume`, zarr I/O, analytic
+fields) live in :mod:`isojax.chunked`; the multi-core sampler on one machine
+(:func:`use_all_cores`, :func:`sample_sharded`) in :mod:`isojax.sampling`. Both
+are re-exported here.
 """
 
 from __future__ import annotations
@@ -51,45 +51,60 @@ from __future__ import annotations
 import dataclasses
 import math
 import operator
-import os
+import time
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _kernels as K
+from . import _pipeline as pipe
+from . import chunked as _chunked
 from . import surface as _surface
+from ._info import Fractions
+from ._streams import Salt, derive, numpy_rng, seeds_from_key
+from ._validate import (
+    check_density,
+    check_integrate_options,
+    check_key,
+    check_n,
+    check_radius,
+)
+from .chunked import (  # noqa: F401 - the chunked volumes are re-exported (__all__)
+    ChunkedVolume,
+    _dask,
+    _eval_field,
+    chunked,
+    field_volume,
+    open_zarr,
+    save_zarr,
+    sphere,
+    torus,
+)
 from .integrate import Estimate
 from .integrate import integrate as _integrate_cells
+from .poisson import PoissonDisk, PoissonDiskInfo, _poisson
 from .sampling import (
     DEFAULT_REGIONS,
     DEFAULT_TILES,
-    _check_density,
-    _check_key,
-    _check_n,
-    _check_options,
-    _check_phi,
-    _rng_from_key,
-    _sample,
-    region_table,
+    TableOptions,
+    _SampleCounts,
+    sample_sharded,
+    table_for,
+    use_all_cores,
 )
-from .surface import EmptySurfaceError, Isosurface
-from .volume import Volume, _as_triple, _Grid
+from .surface import EmptySurfaceError
+from .volume import Volume
 
 __all__ = [
-    "ChunkedVolume",
+    *_chunked.__all__,  # re-exported
     "ChunkedIsosurface",
     "ChunkedSampleInfo",
-    "chunked",
-    "field_volume",
-    "sphere",
-    "torus",
-    "open_zarr",
-    "save_zarr",
     "isosurface",
     "sample",
+    "sample_with_normals",
     "integrate",
     "poisson_disk",
     "use_all_cores",
@@ -100,256 +115,6 @@ _PILOT = 1 << 16  # proposals per chunk for its pilot area (one kernel batch)
 _BATCH = 1 << 20  # proposals per kernel call inside a chunk (or _PILOT for small counts)
 _MIN_CELLS = 1 << 14  # per-chunk cell tables are padded to a power of two >= this
 _INT_BLOCK = 1 << 12  # cells per integrate() call (one compiled shape for every chunk)
-_SALT_PILOT, _SALT_SAMPLE, _SALT_PICK, _SALT_MPS = 0x5CA1, 0x5CA2, 0x5CA3, 0x5CA4
-
-
-def _dask():
-    try:
-        import dask
-        import dask.array as da
-    except ImportError as e:  # pragma: no cover - dask is an optional dependency
-        raise ImportError(
-            "chunked volumes need dask: pip install 'isojax[dask]' (dask[array], distributed, zarr)"
-        ) from e
-    return dask, da
-
-
-# ----------------------------------------------------------------------------- volumes
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class ChunkedVolume(_Grid):
-    """A volume stored in chunks: a 3-D ``dask.array`` plus spacing and origin.
-
-    ``values[i, j, k]`` is the field at ``origin + (i, j, k) * spacing`` (as in
-    :class:`isojax.Volume`). Nothing is read until a function needs a chunk.
-    ``field`` (set by :func:`field_volume`) lets chunks with their halo be
-    evaluated directly from the analytic function, with no neighbour reads.
-
-    >>> import isojax
-    >>> cv = isojax.scale.torus(64, chunks=32)
-    >>> cv.shape, cv.num_chunks
-    ((64, 64, 64), 8)
-    """
-
-    values: Any
-    spacing: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
-    origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    field: Callable | None = None
-
-    def __post_init__(self):
-        _, da = _dask()
-        if not isinstance(self.values, da.Array):
-            raise TypeError(
-                f"ChunkedVolume values must be a dask array, got {type(self.values).__name__}; "
-                "use isojax.scale.chunked(array, chunks=...)"
-            )
-        if self.values.ndim != 3 or min(self.values.shape) < 2:
-            raise ValueError(
-                f"volume values must be 3-D with >= 2 samples per axis, got {self.values.shape}"
-            )
-        dt = np.dtype(self.values.dtype)
-        if not (np.issubdtype(dt, np.integer) or np.issubdtype(dt, np.floating)):
-            raise TypeError(f"volume values must be real numbers, got dtype {dt}")
-        object.__setattr__(self, "spacing", _as_triple("spacing", self.spacing, positive=True))
-        object.__setattr__(self, "origin", _as_triple("origin", self.origin, positive=False))
-
-    @property
-    def chunks(self) -> tuple:
-        """Chunk sizes per axis, as in ``dask.array.Array.chunks``."""
-        return self.values.chunks
-
-    @property
-    def grid(self) -> tuple[int, int, int]:
-        """Number of chunks along each axis."""
-        return tuple(len(c) for c in self.chunks)
-
-    @property
-    def num_chunks(self) -> int:
-        return int(np.prod(self.grid))
-
-    def to_volume(self) -> Volume:
-        """Read the whole volume into memory (only for volumes that fit)."""
-        return Volume(np.asarray(self.values.compute()), spacing=self.spacing, origin=self.origin)
-
-    def __repr__(self) -> str:
-        sp = ", ".join(f"{s:g}" for s in self.spacing)
-        return (
-            f"ChunkedVolume(shape={self.shape}, dtype={self.values.dtype}, "
-            f"chunks={self.grid}, spacing=({sp}))"
-        )
-
-
-def chunked(values, chunks=128, *, spacing=None, origin=None) -> ChunkedVolume:
-    """A :class:`ChunkedVolume` from a Volume, a numpy/zarr array or a dask array.
-
-    ``chunks``: voxels per chunk (one number or one per axis; dask's rules);
-    ignored for a dask array that is already chunked (rechunk it yourself).
-    A Volume's spacing and origin are kept unless given.
-
-    >>> import isojax
-    >>> cv = isojax.scale.chunked(isojax.examples.sphere(32), chunks=16)
-    >>> cv.grid
-    (2, 2, 2)
-    """
-    _, da = _dask()
-    if isinstance(values, Volume):
-        spacing = values.spacing if spacing is None else spacing
-        origin = values.origin if origin is None else origin
-        values = values.values
-    if not isinstance(values, da.Array):
-        values = da.from_array(values, chunks=chunks)
-    return ChunkedVolume(
-        values,
-        spacing=np.ones(3) if spacing is None else spacing,
-        origin=np.zeros(3) if origin is None else origin,
-    )
-
-
-def _axes(origin, spacing, lo, hi):
-    """World coordinates of voxels lo..hi-1 per axis, broadcastable as np.ogrid."""
-    ax = [origin[a] + np.arange(lo[a], hi[a], dtype=np.float64) * spacing[a] for a in range(3)]
-    return ax[0][:, None, None], ax[1][None, :, None], ax[2][None, None, :]
-
-
-def _eval_field(f, origin, spacing, lo, hi, dtype):
-    out = np.asarray(f(*_axes(origin, spacing, lo, hi)))
-    shape = tuple(int(b - a) for a, b in zip(lo, hi, strict=True))
-    return np.ascontiguousarray(np.broadcast_to(out, shape), dtype=dtype)
-
-
-def field_volume(
-    f: Callable, shape, *, chunks=128, spacing=None, origin=None, dtype=np.float32
-) -> ChunkedVolume:
-    """A lazily generated volume: ``f(x, y, z)`` evaluated chunk by chunk.
-
-    ``f`` takes world coordinates as broadcastable numpy arrays (``(nx, 1, 1)``,
-    ``(1, ny, 1)``, ``(1, 1, nz)``) and returns the field on their grid. Without
-    ``spacing``/``origin`` the grid is the examples' one: centred on 0, longest
-    box edge 1. Nothing is evaluated until a chunk is needed, so a 2048³ field
-    (32 GiB as float32) costs no memory. ``f`` must be picklable (a module-level
-    function, or anything cloudpickle handles) to run on a distributed cluster.
-
-    >>> import numpy as np, isojax
-    >>> cv = isojax.scale.field_volume(lambda x, y, z: x + y + z, (33, 33, 33), chunks=16)
-    >>> cv.values[:2, 0, 0].compute().tolist()
-    [-1.5, -1.46875]
-    """
-    _, da = _dask()
-    shape = tuple(int(s) for s in shape)
-    if len(shape) != 3 or min(shape) < 2:
-        raise ValueError(f"shape must be 3 sizes >= 2, got {shape}")
-    if not callable(f):
-        raise TypeError("f must be a function f(x, y, z) -> values")
-    if spacing is None:
-        spacing = 1.0 / (max(shape) - 1)
-    spacing = _as_triple("spacing", spacing, positive=True)
-    if origin is None:
-        origin = -(np.asarray(shape, np.float64) - 1.0) * spacing / 2.0
-    origin = _as_triple("origin", origin, positive=False)
-    dtype = np.dtype(dtype)
-
-    def block(block_info=None):
-        loc = block_info[None]["array-location"]
-        lo, hi = [a for a, _ in loc], [b for _, b in loc]
-        return _eval_field(f, origin, spacing, lo, hi, dtype)
-
-    values = da.map_blocks(block, chunks=da.core.normalize_chunks(chunks, shape), dtype=dtype)
-    return ChunkedVolume(values, spacing=spacing, origin=origin, field=f)
-
-
-@dataclasses.dataclass(frozen=True)
-class _SphereField:
-    radius: float
-
-    def __call__(self, x, y, z):
-        return np.sqrt(x**2 + y**2 + z**2) - self.radius
-
-
-@dataclasses.dataclass(frozen=True)
-class _TorusField:
-    R: float
-    r: float
-
-    def __call__(self, x, y, z):
-        q = np.sqrt(x**2 + y**2) - self.R
-        return np.sqrt(q**2 + z**2) - self.r
-
-
-def sphere(n: int = 64, radius: float = 0.4, *, chunks=128) -> ChunkedVolume:
-    """:func:`isojax.examples.sphere` as a lazily generated chunked volume (same values)."""
-    return field_volume(_SphereField(float(radius)), (n, n, n), chunks=chunks)
-
-
-def torus(n: int = 128, R: float = 0.3, r: float = 0.1, *, chunks=128) -> ChunkedVolume:
-    """:func:`isojax.examples.torus` as a lazily generated chunked volume (same values)."""
-    return field_volume(_TorusField(float(R), float(r)), (n, n, n), chunks=chunks)
-
-
-# ----------------------------------------------------------------------------- zarr
-
-
-def open_zarr(path, *, spacing=None, key: str | None = None) -> ChunkedVolume:
-    """A zarr array (or the array ``key``/``"values"`` of a zarr group) as a ChunkedVolume.
-
-    Spacing and origin come from the array's attributes ``spacing`` and
-    ``origin`` (as :func:`save_zarr` writes them), else 1 and 0; ``spacing``
-    overrides. The dask chunks are the zarr chunks.
-    """
-    _, da = _dask()
-    import zarr
-
-    node = zarr.open(str(path), mode="r")
-    if isinstance(node, zarr.Group):
-        names = sorted(node.array_keys())
-        name = key if key is not None else ("values" if "values" in names else None)
-        if name is None and len(names) == 1:
-            name = names[0]
-        if key is not None and key not in names:
-            raise ValueError(f"{path}: no array named {key!r}; the group holds {names}")
-        if name is None:
-            raise ValueError(f"{path}: name the array with key=...; the group holds {names}")
-        node = node[name]
-    elif key is not None:
-        raise ValueError(f"{path}: key={key!r} given, but the store is a single array")
-    if node.ndim != 3:
-        raise ValueError(f"{path}: expected a 3-D array, got shape {node.shape}")
-    attrs = dict(node.attrs)
-    sp = attrs.get("spacing", 1.0) if spacing is None else spacing
-    values = da.from_array(node, chunks=node.chunks)
-    try:
-        return ChunkedVolume(values, spacing=sp, origin=attrs.get("origin", 0.0))
-    except (TypeError, ValueError) as e:
-        raise type(e)(f"{path}: {e}") from e
-
-
-def save_zarr(path, vol, chunks=128, *, compressors="auto"):
-    """Write a Volume or ChunkedVolume as a zarr array with ``spacing``/``origin`` attributes.
-
-    A ChunkedVolume is written chunk by chunk (its own chunks), never held whole.
-    Returns the path. ``compressors=None`` stores chunks uncompressed.
-    """
-    _, da = _dask()
-    import zarr
-
-    if isinstance(vol, Volume):
-        vol = chunked(vol, chunks)
-    if not isinstance(vol, ChunkedVolume):
-        raise TypeError(f"expected a Volume or ChunkedVolume, got {type(vol).__name__}")
-    values = vol.values
-    if not all(len(set(c[:-1])) <= 1 and c[-1] <= c[0] for c in values.chunks):
-        values = values.rechunk(chunks)  # zarr needs regular chunks
-    z = zarr.create_array(
-        store=str(path),
-        shape=vol.shape,
-        chunks=tuple(int(c[0]) for c in values.chunks),
-        dtype=values.dtype,
-        compressors=compressors,
-        overwrite=True,
-    )
-    z.attrs.update({"spacing": vol.spacing.tolist(), "origin": vol.origin.tolist()})
-    da.store(values, z, lock=False)
-    return path
 
 
 # ----------------------------------------------------------------------------- chunk tasks
@@ -382,14 +147,27 @@ def _halo_blocks(cv: ChunkedVolume):
     ]
 
 
-def _key_of(key_data, *salts):
-    key = jax.random.wrap_key_data(jnp.asarray(key_data, jnp.uint32))
-    for s in salts:
-        key = jax.random.fold_in(key, int(s))
-    return key
+def _key_of(key_data, salt: Salt, *indices):
+    """``derive`` of the caller's key, passed to tasks as its raw data (picklable)."""
+    return derive(jax.random.wrap_key_data(jnp.asarray(key_data, jnp.uint32)), salt, *indices)
 
 
-def _chunk_surface(block, offset, spacing, origin, level32, scale, multiple=None):
+class _Where(NamedTuple):
+    """What every chunk task needs besides its block: the grid, the level, the options."""
+
+    spacing: np.ndarray
+    origin: np.ndarray
+    level32: float
+    scale: float
+    opts: TableOptions | None = None
+
+    @classmethod
+    def of(cls, cs: ChunkedIsosurface) -> _Where:
+        cv = cs.volume
+        return cls(cv.spacing, cv.origin, cs.level, cv.scale, cs.options)
+
+
+def _chunk_surface(block, offset, where: _Where, multiple=None):
     """The boundary cells a chunk owns, from its block with halo (None: no cells).
 
     The table is padded to a power of two >= ``_MIN_CELLS`` (or to a multiple of
@@ -399,11 +177,12 @@ def _chunk_surface(block, offset, spacing, origin, level32, scale, multiple=None
     block = np.asarray(block)
     if min(block.shape) < 2:
         return None
-    vol = Volume(block, spacing=spacing, origin=origin + offset * spacing)
-    surf = _surface.isosurface(vol, float(np.float32(level32)))
+    sp = where.spacing
+    vol = Volume(block, spacing=sp, origin=where.origin + offset * sp)
+    surf = _surface.isosurface(vol, float(np.float32(where.level32)))
     if surf.level_shift != 0.0:  # the level was chosen off every grid value, globally
         raise RuntimeError("a chunk holds a grid value equal to the level")
-    m = surf.num_cells
+    m = surf.num_slots
     if m == 0:
         return None
     if multiple is None:
@@ -417,19 +196,20 @@ def _chunk_surface(block, offset, spacing, origin, level32, scale, multiple=None
         size=jnp.asarray(pad(K.to_numpy(surf.size), cap, 1)),
         corners=jnp.asarray(pad(K.to_numpy(surf.corners), cap)),
         valid=jnp.asarray(pad(K.to_numpy(surf.valid), cap, False)),
-        scale=scale,
+        scale=where.scale,
     )
 
 
-def _summary_task(block, offset, spacing, origin, level32, scale, opts, key_data, cid, keep):
+def _summary_task(block, offset, where: _Where, key_data, cid, keep):
     """Value range, exact-level flag, cells, proposal mass and a pilot area of one chunk
     (``keep``: and its region table, or None)."""
-    out, table = _summary(block, offset, spacing, origin, level32, scale, opts, key_data, cid)
+    out, table = _summary(block, offset, where, key_data, cid)
     return (out, table) if keep else out
 
 
-def _summary(block, offset, spacing, origin, level32, scale, opts, key_data, cid):
+def _summary(block, offset, where: _Where, key_data, cid):
     block = np.asarray(block)
+    level32 = where.level32
     out = {
         "lo": float(block.min()),
         "hi": float(block.max()),
@@ -445,32 +225,32 @@ def _summary(block, offset, spacing, origin, level32, scale, opts, key_data, cid
     }
     if out["equal"]:
         return out, None
-    surf = _chunk_surface(block, offset, spacing, origin, level32, scale)
+    surf = _chunk_surface(block, offset, where)
     if surf is None:
         return out, None
-    out["cells"] = int(np.count_nonzero(K.to_numpy(surf.valid)))
+    out["cells"] = surf.num_boundary_cells
     try:
-        table = region_table(surf, **opts)
+        table = table_for(surf, where.opts)
     except EmptySurfaceError:
         return out, None
     out["regions"], out["mass"] = table.size, table.mass
     # pilot area W_c * accepted / proposals (binomial variance): sets proposal counts
     _, _, counts = _proposals(
-        table, K.seeds_from_key(_key_of(key_data, _SALT_PILOT, cid)), _PILOT, False
+        table, seeds_from_key(_key_of(key_data, Salt.CHUNK_PILOT, cid)), _PILOT, False
     )
     p = counts[2] / _PILOT
     out["area"], out["var"] = table.mass * p, table.mass**2 * p * (1 - p) / _PILOT
     return out, table
 
 
-def _integrate_task(block, offset, spacing, origin, level32, scale, key_data, cid, per_region, kw):
+def _integrate_task(block, offset, where: _Where, key_data, cid, per_region, kw):
     """:func:`isojax.integrate` over a chunk's cells, in blocks of one compiled shape."""
-    surf = _chunk_surface(block, offset, spacing, origin, level32, scale, multiple=_INT_BLOCK)
+    surf = _chunk_surface(block, offset, where, multiple=_INT_BLOCK)
     if surf is None:
         return 0.0, 0.0, 0
     value = var = 0.0
     used = 0
-    for b, i in enumerate(range(0, surf.num_cells, _INT_BLOCK)):
+    for b, i in enumerate(range(0, surf.num_slots, _INT_BLOCK)):
         part = dataclasses.replace(
             surf,
             origin=surf.origin[i : i + _INT_BLOCK],
@@ -478,7 +258,9 @@ def _integrate_task(block, offset, spacing, origin, level32, scale, key_data, ci
             corners=surf.corners[i : i + _INT_BLOCK],
             valid=surf.valid[i : i + _INT_BLOCK],
         )
-        est = _integrate_cells(_key_of(key_data, cid, b), part, 3 * _INT_BLOCK * per_region, **kw)
+        est = _integrate_cells(
+            _key_of(key_data, Salt.CHUNK_INTEGRATE, cid, b), part, 3 * _INT_BLOCK * per_region, **kw
+        )
         value += float(est.value)
         var += float(est.stderr) ** 2
         used += int(est.n)
@@ -488,39 +270,18 @@ def _integrate_task(block, offset, spacing, origin, level32, scale, key_data, ci
 def _proposals(table, seeds, count: int, normals: bool, density=None):
     """Exactly ``count`` proposals 0..count-1 of a region table: accepted points, counts."""
     batch = _PILOT if count <= _BATCH else _BATCH  # two compiled shapes for all chunks
-    pts_l, nrm_l = [], []
-    counts = np.zeros(3, np.int64)
-    for start in range(0, count, batch):
-        slot, coin, xi, eta, u = K.draw_uniforms(
-            seeds, jnp.uint32(start & 0xFFFFFFFF), jnp.uint32(start >> 32), batch=batch
-        )
-        region = K.pick_regions(table.prob, table.alias, slot, coin, log2_slots=table.log2_slots)
-        row = K.gather_rows(table.cols, region)
-        pts, nrm, codes, phi = K.evaluate_batch(
-            row, region, xi, eta, u, weights=table.weights, density=density, normals=normals
-        )
-        codes = K.to_numpy(codes)
-        _check_phi(phi, codes)
-        codes = codes[: min(batch, count - start)]
-        idx = np.flatnonzero(codes == 2)
-        counts += np.bincount(codes, minlength=3)
-        pts_l.append(K.to_numpy(pts)[idx])
-        if normals:
-            nrm_l.append(K.to_numpy(nrm)[idx])
-    pts = np.concatenate(pts_l) if pts_l else np.zeros((0, 3), np.float32)
-    nrm = np.concatenate(nrm_l) if normals and nrm_l else None
+    prop = pipe.Proposals(pipe.TableRows.of(table), seeds, batch, table.weights, density, normals)
+    pts, nrm, _, counts = pipe.collect(prop, 0, count)
     return pts, nrm, counts
 
 
-def _sample_task(
-    block, offset, spacing, origin, level32, scale, opts, key_data, salts, count, nrm, density
-):
-    surf = _chunk_surface(block, offset, spacing, origin, level32, scale)
-    return _sample_kept(region_table(surf, **opts), key_data, salts, count, nrm, density)
+def _sample_task(block, offset, where: _Where, key_data, salts, count, nrm, density):
+    surf = _chunk_surface(block, offset, where)
+    return _sample_kept(table_for(surf, where.opts), key_data, salts, count, nrm, density)
 
 
 def _sample_kept(table, key_data, salts, count, nrm, density=None):
-    seeds = K.seeds_from_key(_key_of(key_data, *salts))
+    seeds = seeds_from_key(_key_of(key_data, *salts))
     return _proposals(table, seeds, int(count), nrm, density)
 
 
@@ -543,7 +304,7 @@ class ChunkedIsosurface:
         :func:`isojax.isosurface` does it, globally: ``level_shift``)
     cells, regions : (C,) int arrays
     mass, area, area_var : (C,) float arrays, world units²
-    options : dict, the sampler options the masses belong to
+    options : isojax.sampling.TableOptions, the sampler options the masses belong to
     tables : per chunk, its region table kept in the scheduler's memory (a
         persisted ``dask.delayed``; ``keep=True``; used by :func:`sample`), or None:
         rebuilt per call
@@ -557,16 +318,23 @@ class ChunkedIsosurface:
     mass: np.ndarray
     area: np.ndarray
     area_var: np.ndarray
-    options: dict
+    options: TableOptions
     tables: tuple | None = None
 
     @property
-    def num_cells(self) -> int:
+    def num_boundary_cells(self) -> int:
+        """Number of boundary cells over all chunks (chunk tables have no padding)."""
         return int(self.cells.sum())
 
     @property
+    def num_cells(self) -> int:
+        """An alias of :attr:`num_boundary_cells` (an in-memory table's ``num_cells``
+        counts its padding slots too)."""
+        return self.num_boundary_cells
+
+    @property
     def is_empty(self) -> bool:
-        return self.num_cells == 0
+        return self.num_boundary_cells == 0
 
     @property
     def scale(self) -> float:
@@ -574,7 +342,7 @@ class ChunkedIsosurface:
 
     def __repr__(self) -> str:
         return (
-            f"ChunkedIsosurface(level={self.level:g}, cells={self.num_cells}, "
+            f"ChunkedIsosurface(level={self.level:g}, cells={self.num_boundary_cells}, "
             f"chunks={int(np.count_nonzero(self.cells))}/{self.cells.size})"
         )
 
@@ -587,10 +355,10 @@ def _compute(tasks):
 def _summaries(cv, level32, opts, key_data, keep=False):
     """Per-chunk summaries (and, with ``keep``, the persisted per-chunk region tables)."""
     dask, _ = _dask()
+    where = _Where(cv.spacing, cv.origin, float(level32), cv.scale, opts)
     task = dask.delayed(_summary_task, pure=True)
     tasks = [
-        task(b, off, cv.spacing, cv.origin, float(level32), cv.scale, opts, key_data, cid, keep)
-        for cid, (_, off, b) in enumerate(_halo_blocks(cv))
+        task(b, off, where, key_data, cid, keep) for cid, (_, off, b) in enumerate(_halo_blocks(cv))
     ]
     if not keep:
         return _compute(tasks), None
@@ -628,10 +396,9 @@ def isosurface(
     if not isinstance(cv, ChunkedVolume):
         raise TypeError(f"expected an isojax.scale.ChunkedVolume, got {type(cv).__name__}")
     c = _surface._check_level(level)
-    tiles = _check_options(weights, regions, tiles)
-    opts = {"weights": weights, "regions": regions, "tiles": tiles}
+    opts = TableOptions(weights, regions, tiles)
     # pilot areas need a key of their own; a fixed one: the table is not random
-    key_data = np.asarray(jax.random.key_data(jax.random.key(0x150)), np.uint32)
+    key_data = np.asarray(jax.random.key_data(jax.random.key(Salt.CHUNK_TABLE)), np.uint32)
     c32 = np.float32(c)
     res, tables = _summaries(cv, c32, opts, key_data, keep)
     shift = 0.0
@@ -674,7 +441,13 @@ def _check_csurf(cs) -> None:
 # ----------------------------------------------------------------------------- sampling
 
 
-class ChunkedSampleInfo(NamedTuple):
+_ChunkedCounts = NamedTuple(
+    "_ChunkedCounts",
+    [*_SampleCounts.__annotations__.items(), ("rounds", int), ("chunk_counts", np.ndarray)],
+)
+
+
+class ChunkedSampleInfo(Fractions, _ChunkedCounts):
     """Counts of one chunked sampling run.
 
     ``proposals = out_of_cell + rejected + accepted`` over all chunks and rounds;
@@ -684,29 +457,10 @@ class ChunkedSampleInfo(NamedTuple):
     proposals were needed (1 unless the pilot area was low).
     """
 
-    proposals: int
-    out_of_cell: int
-    rejected: int
-    accepted: int
-    regions: int
-    proposal_mass: float
-    rounds: int
-    chunk_counts: np.ndarray
-
-    @property
-    def acceptance(self) -> float:
-        return self.accepted / max(self.proposals, 1)
+    __slots__ = ()
 
 
-def sample(
-    key: jax.Array,
-    cs: ChunkedIsosurface,
-    n: int,
-    *,
-    density: Callable | None = None,
-    normals: bool = False,
-    _split: str = "proposals",
-):
+def sample(key: jax.Array, cs: ChunkedIsosurface, n: int, *, density: Callable | None = None):
     """``n`` i.i.d. area-uniform points on a chunked isosurface (exact across chunks).
 
     The same distribution as :func:`isojax.sample` on the volume in memory,
@@ -721,7 +475,6 @@ def sample(
     Returns
     -------
     points : (n, 3) float32, world coordinates, in random order
-    normals : (n, 3) float32 unit normals, only with ``normals=True``
     info : ChunkedSampleInfo
 
     >>> import jax, isojax
@@ -730,19 +483,48 @@ def sample(
     >>> pts.shape, int(info.chunk_counts.sum())
     ((1000, 3), 1000)
     """
+    pts, _, info = _sample(key, cs, n, density, normals=False)
+    return pts, info
+
+
+def sample_with_normals(
+    key: jax.Array, cs: ChunkedIsosurface, n: int, *, density: Callable | None = None
+):
+    """Like :func:`sample`, also returning unit normals ``(n, 3)`` (gradient direction)."""
+    return _sample(key, cs, n, density, normals=True)
+
+
+def _multinomial_plan(rng, left: int, prob: np.ndarray, accept: float):
+    """Proposals per chunk for the next round: one multinomial of ``N`` on ``W_c / W``.
+
+    ``N`` is sized so that about ``left + 6 sqrt(left)`` points are accepted.
+    Returns the counts (C,) and no per-chunk cut (every accepted point is kept).
+    """
+    total = math.ceil((left + 6.0 * math.sqrt(left) + 64) / accept)
+    return rng.multinomial(total, prob), None
+
+
+def _sample(key, cs, n, density, *, normals, plan=_multinomial_plan):
+    """Chunked sampling after argument checks: ``(points, normals or None, info)``.
+
+    ``plan(rng, left, prob, accept) -> (proposals per chunk, cut per chunk or None)``
+    decides each round (a cut keeps only the first points of a chunk; the test of
+    the biased alternative, n points split on the masses, passes its own plan).
+    """
     dask, _ = _dask()
-    key = _check_key(key)
+    key = check_key(key)
     _check_csurf(cs)
-    n = _check_n(n)
-    density = _check_density(density)
+    n = check_n(n)
+    density = check_density(density)
     if cs.is_empty or cs.mass.sum() <= 0:
         raise EmptySurfaceError(
             f"the isosurface F = {cs.level:g} has no boundary cells: nothing to sample"
         )
     key_data = np.asarray(jax.random.key_data(key), np.uint32)
-    rng = _rng_from_key(key, _SALT_PICK)
+    rng = numpy_rng(key, Salt.CHUNK_PICK)
     cv = cs.volume
     blocks = _halo_blocks(cv)
+    where = _Where.of(cs)
     prob = cs.mass / cs.mass.sum()
     # acceptance = area / mass (density 1); the pilot area sets the proposal count
     # (floored: a pilot that saw next to nothing must not ask for 1000 n proposals;
@@ -753,43 +535,22 @@ def sample(
     pts_l, nrm_l, cid_l = [], [], []
     counts = np.zeros(3, np.int64)
     got, rounds = 0, 0
-    if _split == "points":  # negative control only: n split on the proposal masses (biased)
-        need = rng.multinomial(n, prob)
     while got < n:
-        if _split == "points":
-            per = [
-                math.ceil((need[c] + 6 * math.sqrt(need[c]) + 16) / accept)
-                for c in range(prob.size)
-            ]
-            per = np.where(need > 0, per, 0)
-        else:
-            left = n - got
-            total = math.ceil((left + 6.0 * math.sqrt(left) + 64) / accept)
-            per = rng.multinomial(total, prob)
+        per, cut = plan(rng, n - got, prob, accept)
+        salts = [(Salt.CHUNK_SAMPLE, rounds, int(c)) for c in range(prob.size)]
         todo = [
-            kept(cs.tables[c], key_data, (_SALT_SAMPLE, rounds, c), int(per[c]), normals, density)
+            kept(cs.tables[c], key_data, salts[c], int(per[c]), normals, density)
             if cs.tables is not None
             else task(
-                blocks[c][2],
-                blocks[c][1],
-                cv.spacing,
-                cv.origin,
-                cs.level,
-                cv.scale,
-                cs.options,
-                key_data,
-                (_SALT_SAMPLE, rounds, c),
-                int(per[c]),
-                normals,
-                density,
+                blocks[c][2], blocks[c][1], where, key_data, salts[c], int(per[c]), normals, density
             )
             for c in np.flatnonzero(per)
         ]
         out = _compute(todo)
         for c, (p, nr, cnt) in zip(np.flatnonzero(per), out, strict=True):
-            if _split == "points":
-                p = p[: need[c]]
-                nr = None if nr is None else nr[: need[c]]
+            if cut is not None:
+                p = p[: cut[c]]
+                nr = None if nr is None else nr[: cut[c]]
             pts_l.append(p)
             cid_l.append(np.full(p.shape[0], c, np.int32))
             if normals:
@@ -798,7 +559,7 @@ def sample(
         got = sum(p.shape[0] for p in pts_l)
         rounds += 1
         accept = float(np.clip(counts[2] / max(counts.sum(), 1), 1e-3, 1.0))
-        if _split == "points":
+        if cut is not None:
             break
         if got == 0 and rounds >= 8:
             raise ValueError(
@@ -819,9 +580,7 @@ def sample(
         rounds=rounds,
         chunk_counts=np.bincount(cid[pick], minlength=cv.num_chunks),
     )
-    if normals:
-        return pts[pick], np.concatenate(nrm_l)[pick], info
-    return pts[pick], info
+    return pts[pick], (np.concatenate(nrm_l)[pick] if normals else None), info
 
 
 def integrate(
@@ -835,8 +594,9 @@ def integrate(
     """Area of a chunked isosurface: :func:`isojax.integrate` per chunk, summed.
 
     ``n`` proposals in all, spread over the chunks in proportion to their cells
-    (each chunk's estimator is the in-memory one; its key is ``fold_in(key,
-    chunk)``). Returns an :class:`isojax.Estimate` (``value ± stderr``, floats)
+    (each chunk's estimator is the in-memory one, with a key derived from the
+    key and the chunk). Returns an :class:`isojax.Estimate` (``value ± stderr``,
+    0-d arrays like :func:`isojax.integrate`'s)
     and the per-chunk values (C,).
 
     >>> import jax, isojax
@@ -846,37 +606,21 @@ def integrate(
     (True, (8,))
     """
     dask, _ = _dask()
-    key = _check_key(key)
+    key = check_key(key)
     _check_csurf(cs)
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n <= 0:
         raise ValueError(f"n must be a positive integer, got {n!r}")
-    if weights not in K.WEIGHTS:
-        raise ValueError(f"weights must be one of {K.WEIGHTS}, got {weights!r}")
-    if regions not in ("bbox", "face"):
-        raise ValueError(f"integrate supports regions 'bbox' or 'face', got {regions!r}")
-    per_region = max(2, -(-int(n) // (3 * max(cs.num_cells, 1))))
+    check_integrate_options(weights, regions)
+    per_region = max(2, -(-int(n) // (3 * max(cs.num_boundary_cells, 1))))
     key_data = np.asarray(jax.random.key_data(key), np.uint32)
     cv = cs.volume
     task = dask.delayed(_integrate_task, pure=True)
     blocks = _halo_blocks(cv)
     live = np.flatnonzero(cs.cells)
     kw = {"weights": weights, "regions": regions}
+    where = _Where.of(cs)
     out = _compute(
-        [
-            task(
-                blocks[c][2],
-                blocks[c][1],
-                cv.spacing,
-                cv.origin,
-                cs.level,
-                cv.scale,
-                key_data,
-                int(c),
-                per_region,
-                kw,
-            )
-            for c in live
-        ]
+        [task(blocks[c][2], blocks[c][1], where, key_data, int(c), per_region, kw) for c in live]
     )
     values = np.zeros(cv.num_chunks)
     var = 0.0
@@ -885,109 +629,20 @@ def integrate(
         values[c] = v
         var += s2
         used += m
-    est = Estimate(float(values.sum()), math.sqrt(var), used)
+    # arrays, as isojax.integrate's (float32 under JAX's default precision)
+    est = Estimate(jnp.asarray(values.sum()), jnp.asarray(math.sqrt(var)), jnp.asarray(used))
     return est, values
-
-
-# ----------------------------------------------------------------------------- multi-core
-
-
-def use_all_cores(count: int | None = None) -> int:
-    """Ask XLA for ``count`` CPU devices (default: the cores this process may use).
-
-    Must run before JAX initialises its backend (before the first array is
-    made); raises ``RuntimeError`` afterwards. Returns the device count asked
-    for. Equivalent to ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-    or ``jax.config.update("jax_num_cpu_devices", N)``. Needed only for
-    :func:`sample_sharded`; XLA's own threads already use every core for one
-    device (see ``docs/scale.md`` for when sharding helps).
-    """
-    from jax._src import xla_bridge
-
-    if count is None:
-        count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    count = int(count)
-    if count < 1:
-        raise ValueError(f"count must be a positive integer, got {count}")
-    if xla_bridge.backends_are_initialized():
-        if len(jax.devices("cpu")) == count:
-            return count
-        raise RuntimeError(
-            "JAX has already started its CPU backend with "
-            f"{len(jax.devices('cpu'))} device(s); call isojax.scale.use_all_cores() "
-            "before any JAX computation (or set XLA_FLAGS="
-            f"--xla_force_host_platform_device_count={count} before starting Python)"
-        )
-    jax.config.update("jax_num_cpu_devices", count)
-    return count
-
-
-def sample_sharded(key: jax.Array, surf: Isosurface, n: int, *, devices=None, **kwargs):
-    """:func:`isojax.sample` with every batch's proposals split over several devices.
-
-    ``devices`` defaults to all CPU devices (see :func:`use_all_cores`). The
-    points are bit-identical to ``isojax.sample(key, surf, n, **kwargs)`` for
-    any number of devices: proposal ``j`` depends only on the key and ``j``.
-    """
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    devices = list(jax.devices("cpu") if devices is None else devices)
-    if not devices:
-        raise ValueError("devices must name at least one device")
-    if kwargs.get("mode", "iid") != "iid":
-        raise ValueError("sample_sharded draws i.i.d. points only (mode='iid')")
-    # batches are powers of two: use the largest power-of-two number of devices
-    devices = devices[: 1 << (len(devices).bit_length() - 1)]
-    mesh = Mesh(np.array(devices), ("lanes",))
-    return _sample_with(
-        key,
-        surf,
-        n,
-        kwargs,
-        (NamedSharding(mesh, PartitionSpec("lanes")), NamedSharding(mesh, PartitionSpec())),
-    )
-
-
-def _sample_with(key, surf, n, kwargs, sharding):
-    opts = {
-        "density": None,
-        "mode": "iid",
-        "weights": "continuous",
-        "regions": DEFAULT_REGIONS,
-        "tiles": DEFAULT_TILES,
-        "batch_size": 1 << 20,
-        "progress": None,
-    }
-    normals = kwargs.pop("normals", False)
-    unknown = set(kwargs) - set(opts)
-    if unknown:
-        raise TypeError(f"unexpected keyword arguments {sorted(unknown)}")
-    opts.update(kwargs)
-    pts, nrm, info = _sample(key, surf, n, *opts.values(), normals, sharding=sharding)
-    return (pts, nrm, info) if normals else (pts, info)
 
 
 # ----------------------------------------------------------------------------- Poisson disk
 
 
-def _mps_task(block, offset, spacing, origin, level32, scale, opts, key_data, cid, r, fixed):
-    from . import poisson as P
-
-    surf = _chunk_surface(block, offset, spacing, origin, level32, scale)
+def _mps_task(block, offset, where: _Where, key_data, cid, r, fixed):
+    surf = _chunk_surface(block, offset, where)
     if surf is None:
         return np.zeros((0, 3)), None
-    pd, info = P._poisson(
-        _key_of(key_data, _SALT_MPS, cid),
-        surf,
-        r,
-        None,
-        1.0,
-        opts["weights"],
-        opts["regions"],
-        opts["tiles"],
-        None,
-        fixed=fixed,
-    )
+    key = _key_of(key_data, Salt.CHUNK_MPS, cid)
+    pd, info = _poisson(key, surf, r, None, 1.0, where.opts, None, fixed=fixed)
     return pd.points, info
 
 
@@ -1033,15 +688,11 @@ def poisson_disk(key: jax.Array, cs: ChunkedIsosurface, radius: float):
     >>> info.maximal, len(pd) > 50
     (True, True)
     """
-    import time
-
-    from . import poisson as P
-
     dask, _ = _dask()
     t0 = time.perf_counter()
-    key = _check_key(key)
+    key = check_key(key)
     _check_csurf(cs)
-    r = P._check_radius(radius)
+    r = check_radius(radius)
     cv = cs.volume
     r_w = r * cv.scale
     for a in range(3):
@@ -1060,26 +711,13 @@ def poisson_disk(key: jax.Array, cs: ChunkedIsosurface, radius: float):
     points = np.zeros((0, 3))
     infos, added = [], []
     reach = r_w * (1 + 1e-6)
+    where = _Where.of(cs)
     for phase in range(8):
         todo, ids = [], []
         for c in np.flatnonzero((colour == phase) & (cs.cells > 0)):
             lo, hi = boxes[c][0] - reach, boxes[c][1] + reach
             near = points[np.all((points >= lo) & (points <= hi), axis=1)]
-            todo.append(
-                task(
-                    blocks[c][2],
-                    blocks[c][1],
-                    cv.spacing,
-                    cv.origin,
-                    cs.level,
-                    cv.scale,
-                    cs.options,
-                    key_data,
-                    int(c),
-                    r,
-                    near,
-                )
-            )
+            todo.append(task(blocks[c][2], blocks[c][1], where, key_data, int(c), r, near))
             ids.append(c)
         out = _compute(todo)
         new = [p for p, _ in out]
@@ -1089,7 +727,7 @@ def poisson_disk(key: jax.Array, cs: ChunkedIsosurface, radius: float):
             points = np.concatenate([points, *new])
     n = points.shape[0]
     total = lambda f: int(sum(getattr(i, f) for i in infos))  # noqa: E731
-    info = P.PoissonDiskInfo(
+    info = PoissonDiskInfo(
         count=n,
         proposals=total("proposals"),
         out_of_cell=total("out_of_cell"),
@@ -1103,4 +741,4 @@ def poisson_disk(key: jax.Array, cs: ChunkedIsosurface, radius: float):
         radius=r,
         seconds=time.perf_counter() - t0,
     )
-    return P.PoissonDisk(points, np.full(n, r_w), r, 1.0, cv.scale), info
+    return PoissonDisk(points, np.full(n, r_w), r, 1.0, cv.scale), info

@@ -40,8 +40,8 @@ import os
 import numba
 import numpy as np
 
+from ._validate import ram_bytes
 from .quality import _check_mesh, _degenerate, _tri_sq
-from .sampling import ram_bytes
 from .volume import Volume
 
 __all__ = ["mesh_sdf"]

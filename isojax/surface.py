@@ -64,9 +64,20 @@ class Isosurface:
     level_shift: float = dataclasses.field(default=0.0, metadata=dict(static=True))
 
     @property
-    def num_cells(self) -> int:
-        """Number of table slots ``M`` (including padding)."""
+    def num_slots(self) -> int:
+        """Number of table rows ``M``, padding slots (``valid`` False) included."""
         return int(self.corners.shape[0])
+
+    @property
+    def num_cells(self) -> int:
+        """The table's rows ``M``, padding included: an alias of :attr:`num_slots`
+        (kept for compatibility); the real boundary cells are :attr:`num_boundary_cells`."""
+        return self.num_slots
+
+    @property
+    def num_boundary_cells(self) -> int:
+        """Number of real boundary cells (``valid`` rows); concrete tables only."""
+        return int(np.count_nonzero(np.asarray(self.valid)))
 
     def count(self):
         """Number of real boundary cells (an array under jit)."""
@@ -82,7 +93,7 @@ class Isosurface:
             cnt = int(np.sum(np.asarray(self.valid)))
         except (TypeError, jax.errors.ConcretizationTypeError):
             lvl, cnt = "<traced>", "<traced>"
-        return f"Isosurface(level={lvl}, cells={cnt}, slots={self.num_cells})"
+        return f"Isosurface(level={lvl}, cells={cnt}, slots={self.num_slots})"
 
 
 def _check_level(level) -> float:

@@ -11,7 +11,7 @@ MODULES = [
     "isojax.sampling",
     "isojax.integrate",
     "isojax.examples",
-    "isojax.gradients",
+    "isojax.sizing",
     "isojax.poisson",
     "isojax.delaunay",
     "isojax.quality",

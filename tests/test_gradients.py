@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import isojax
-from isojax import gradients as G
+from isojax.integrate import _estimate_grad
 
 R = 0.4  # sphere radius (normalised units)
 H8 = 1.0 / 7.0  # spacing of the 8^3 volumes (unit cube)
@@ -229,7 +229,7 @@ def sphere_fd(size):
 def sphere_level_gradient(key, size, crease=None):
     vol = isojax.examples.sphere(size, radius=R)
     args = (key, vol, 0.0, N_SPHERE, None, None, SPHERE[size], 16)
-    return G._estimate(*args, crease=crease)[1]
+    return _estimate_grad(*args, crease=crease)[1]
 
 
 @pytest.mark.parametrize("size", [32, 64])
@@ -261,7 +261,7 @@ N8 = 2_000_000
 
 def grad8(key, values, level=0.0, f=None, params=None, crease=None):
     vol = isojax.Volume(values, spacing=H8, origin=0.0)
-    return G._estimate(key, vol, level, N8, f, params, CAP8, 16, crease=crease)
+    return _estimate_grad(key, vol, level, N8, f, params, CAP8, 16, crease=crease)
 
 
 @pytest.mark.parametrize("f", [None, f_point_normal], ids=["area", "f"])

@@ -13,7 +13,10 @@ from scipy import stats
 from scipy.spatial import cKDTree
 
 import isojax
+from isojax import _gapfill as GF
 from isojax import poisson as P
+from isojax import sizing
+from isojax._pipeline import box_bounds
 
 P_MIN = 1e-4
 # 2-D random sequential adsorption of disks saturates at coverage 0.547069 of
@@ -206,16 +209,16 @@ def test_deterministic_per_key(torus_surf):
 def test_refine_matches_trilinear():
     rng = np.random.default_rng(0)
     vals = rng.normal(size=(5, 8))
-    g = P._grid27(vals)
+    g = GF.grid27(vals)
     parent, child = np.repeat(np.arange(5), 8), np.tile(np.arange(8), 5)
-    kids = P._children(g, parent, child).reshape(5, 8, 8)
-    lo = P._window(g, np.minimum)
+    kids = GF.children(g, parent, child).reshape(5, 8, 8)
+    lo = GF.window(g, np.minimum)
     np.testing.assert_array_equal(lo, kids.min(axis=2))
     for ch in range(8):
-        off = P._OFF[ch] * 0.5
+        off = GF.CORNERS[ch] * 0.5
         for k in range(8):
-            t = off + 0.5 * P._OFF[k]
-            want = P._trilinear(vals, np.broadcast_to(t, (5, 3)))
+            t = off + 0.5 * GF.CORNERS[k]
+            want = GF.trilinear(vals, np.broadcast_to(t, (5, 3)))
             np.testing.assert_allclose(kids[:, ch, k], want, rtol=1e-12, atol=1e-12)
 
 
@@ -227,25 +230,27 @@ def test_box_darts_are_uniform(scale):
     per sub-box against marching-cubes areas. Negative control on the stretched
     cell: the z chart's bound 3x too large (its points under-accepted) fails.
     """
-    from isojax import _kernels as K
+    from isojax._streams import seeds_from_key
 
     corners = np.asarray(isojax.examples.FIG4_CORNERS, float)
     scale = np.asarray(scale)
     ref = O.reference_bin_areas(corners, 0.0, bins=3, scale=scale)
     idx = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3)
     order = idx[:, 0] + 3 * (idx[:, 1] + 3 * idx[:, 2])  # the oracle's bin index
-    t = (idx[:, None, :] + P._OFF[None]) / 3.0
+    t = (idx[:, None, :] + GF.CORNERS[None]) / 3.0
     vals = np.stack([O.trilinear(corners, *t[:, k].T) for k in range(8)], axis=1)
-    fr = P._Fragments(idx * scale / 3.0, np.tile(scale / 3.0, (27, 1)), vals, None, 0)
-    seeds = K.seeds_from_key(jax.random.key(7))
-    _, pts, reg, _ = P._propose_boxes(fr, "continuous", seeds, 0, 300_000)
+    fr = GF.Fragments(idx * scale / 3.0, np.tile(scale / 3.0, (27, 1)), vals, None, 0)
+    seeds = seeds_from_key(jax.random.key(7))
+    _, pts, reg, _ = GF.box_darts(
+        fr, box_bounds(fr.size[0], "continuous"), "continuous", seeds, 0, 300_000
+    )
     counts = np.bincount(order[reg], minlength=27)
     assert counts.sum() > 20_000
     local = (fr.org[reg] + pts) / scale
     np.testing.assert_allclose(O.trilinear(corners, *local.T), 0.0, atol=1e-4)
     assert O.chi_square_p(counts, ref) > P_MIN
     if not np.all(scale == 1):
-        _, pts, reg, _ = P._propose_boxes(fr, "continuous", seeds, 0, 300_000, bounds=[1, 1, 3])
+        _, pts, reg, _ = GF.box_darts(fr, [1, 1, 3], "continuous", seeds, 0, 300_000)
         assert O.chi_square_p(np.bincount(order[reg], minlength=27), ref) < 1e-6
 
 
@@ -260,8 +265,8 @@ def test_compiled_split_equals_numpy():
     org = rng.random((2000, 3))
     size = np.full((2000, 3), 0.05)
     vals = rng.normal(size=(2000, 8)) - 0.3
-    fr = P._Fragments(org, size, vals, None, 3, pack.near(org, size))
-    want = P._split(fr, pack.covered)
+    fr = GF.Fragments(org, size, vals, None, 3, pack.near(org, size))
+    want = GF.split(fr, pack.covered)
     got = split_uniform(fr.vals, fr.org, fr.size, fr.nb, pack.ext, r * r * (1 - P._EPS))
     assert want.n > 100 and want.n < 8 * fr.n
     for a, b in zip((want.vals, want.org, want.size, want.nb), got[:4], strict=True):
@@ -282,7 +287,7 @@ def test_covered_boxes_are_covered():
     tree = cKDTree(pack.points)
     for i in np.flatnonzero(cov)[:300]:
         x = org[i] + size[i] * rng.random((200, 3))
-        corners = org[i] + size[i] * P._OFF
+        corners = org[i] + size[i] * GF.CORNERS
         assert np.max(tree.query(x)[0]) <= r
         assert np.max(tree.query(corners)[0]) <= r
 
@@ -315,10 +320,10 @@ def test_vertex_curvature_of_sphere():
     """Level sets of a sphere distance field through a vertex p are spheres of radius |p|."""
     vol = isojax.examples.sphere(48)
     surf = isojax.isosurface(vol, 0.0)
-    kappa, ok, inv, _ = P._vertex_curvature(vol, surf)
+    kappa, ok, inv, _ = sizing._vertex_curvature(vol, surf)
     org = np.asarray(surf.origin, np.float64)
     size = np.asarray(surf.size, np.float64)
-    corner = (org[:, None, :] + size[:, None, :] * P._OFF[None]).reshape(-1, 3)
+    corner = (org[:, None, :] + size[:, None, :] * GF.CORNERS[None]).reshape(-1, 3)
     dist = np.linalg.norm(corner, axis=1)
     np.testing.assert_allclose(kappa[inv], 1.0 / dist, rtol=0.02)
     assert ok.all()
@@ -357,7 +362,7 @@ def test_curvature_radius_grade():
     assert np.all(g <= raw + 1e-15) and np.any(g < raw - 1e-6)
     org = np.asarray(surf.origin, np.float64)[np.asarray(surf.valid)]
     size = np.asarray(surf.size, np.float64)[np.asarray(surf.valid)]
-    x = ((org[:, None, :] + size[:, None, :] * P._OFF[None]) / vol.scale).reshape(-1, 3)
+    x = ((org[:, None, :] + size[:, None, :] * GF.CORNERS[None]) / vol.scale).reshape(-1, 3)
     key = np.round((x - x.min(axis=0)) / (size[0, 0] / vol.scale)).astype(np.int64)
     _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
     xs, rs, rr = x[first], g.reshape(-1)[first], raw.reshape(-1)[first]

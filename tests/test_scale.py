@@ -44,7 +44,9 @@ def _owned_cells(cv, level):
     """(origin rows) of every chunk's own table, concatenated."""
     rows = []
     for _, off, block in scale._halo_blocks(cv):
-        surf = scale._chunk_surface(block.compute(), off, cv.spacing, cv.origin, level, cv.scale)
+        surf = scale._chunk_surface(
+            block.compute(), off, scale._Where(cv.spacing, cv.origin, level, cv.scale)
+        )
         if surf is not None:
             rows.append(np.asarray(surf.origin)[np.asarray(surf.valid)])
     return np.concatenate(rows)
@@ -106,7 +108,13 @@ def test_points_split_on_proposal_mass_fails(key, sphere_cs, chunk_areas):
     # negative control: n *points* split on the proposal masses W_c (acceptance
     # differs between chunks, so chunks get counts in proportion to W_c, not area)
     n = 200_000
-    _, info = scale.sample(key, sphere_cs, n, _split="points")
+
+    def points_on_masses(rng, left, prob, accept):
+        need = rng.multinomial(left, prob)
+        per = np.ceil((need + 6 * np.sqrt(need) + 16) / accept).astype(np.int64)
+        return np.where(need > 0, per, 0), need
+
+    _, _, info = scale._sample(key, sphere_cs, n, None, normals=False, plan=points_on_masses)
     live = chunk_areas > 0
     got = info.chunk_counts[live]
     expect = got.sum() * chunk_areas[live] / chunk_areas.sum()
@@ -145,7 +153,7 @@ def test_kept_tables_give_the_same_points(key, sphere_cs):
 
 
 def test_normals(key, sphere_cs):
-    pts, nrm, info = scale.sample(key, sphere_cs, 2000, normals=True)
+    pts, nrm, info = scale.sample_with_normals(key, sphere_cs, 2000)
     radial = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     assert np.min(np.sum(nrm * radial, axis=1)) > 0.99
 

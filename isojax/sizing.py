@@ -1,0 +1,197 @@
+"""Sizing fields for adaptive Poisson-disk sampling: curvature radii and gradation.
+
+A radius field is given by its values at the corners of the surface table's
+cells, ``(M, 8)`` in world units; between them it is the trilinear interpolant,
+so its minimum over any sub-box of a cell is a corner value (exact), which the
+gap-filling covering test relies on (docs/design.md §4).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numba
+import numpy as np
+
+from . import _kernels as K
+from ._gapfill import CORNERS
+from ._validate import check_lam, check_radius
+from .surface import Isosurface
+
+__all__ = ["curvature_radius", "radius_field"]
+
+
+def radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> np.ndarray | None:
+    """(M, 8) world radii at the corners of the valid cells, clipped to [r, lam r]."""
+    if adaptive is None or adaptive is False:
+        return None
+    if adaptive is True:
+        raise TypeError(
+            "adaptive=True needs the volume for curvature: pass "
+            "adaptive=isojax.curvature_radius(vol, surf, radius, lam), a radius array "
+            "(M, 8) or a function of world points (n, 3) -> radii (normalised unit)"
+        )
+    org = K.to_numpy(surf.origin)[cells].astype(np.float64)
+    size = K.to_numpy(surf.size)[cells].astype(np.float64)
+    if callable(adaptive):
+        pts = (org[:, None, :] + size[:, None, :] * CORNERS[None]).reshape(-1, 3)
+        vals = np.asarray(adaptive(pts), dtype=np.float64)
+        if vals.shape not in ((pts.shape[0],), (pts.shape[0], 1)):
+            raise ValueError(
+                f"the radius function returned shape {vals.shape} for {pts.shape[0]} points; "
+                "it must return one radius per point"
+            )
+        vals = vals.reshape(-1, 8)
+    else:
+        vals = np.asarray(adaptive, dtype=np.float64)
+        if vals.shape != (surf.num_cells, 8):
+            raise ValueError(
+                f"a radius array must have shape (M, 8) = ({surf.num_cells}, 8), one value per "
+                f"corner of each cell of the surface table; got {vals.shape}"
+            )
+        vals = vals[cells]
+    if not np.all(np.isfinite(vals)):
+        raise ValueError("the radius field has NaN or infinite values on the surface's cells")
+    if np.any(vals <= 0):
+        raise ValueError("the radius field must be positive")
+    return np.clip(vals * surf.scale, r_w, lam * r_w)
+
+
+def _vertex_curvature(vol, surf: Isosurface):
+    """Max |principal curvature| (world units) at the unique grid vertices of the cells.
+
+    Returns ``kappa`` (V,), ``ok`` (V,) (nonzero gradient), ``inv`` (M * 8,)
+    mapping each cell corner to its vertex, and the vertices' sorted linear grid indices (V,).
+    """
+    values = np.asarray(vol.values)
+    sp = np.asarray(vol.spacing, np.float64)
+    shape = np.array(values.shape)
+    org = K.to_numpy(surf.origin).astype(np.float64)
+    ijk0 = np.rint((org - np.asarray(vol.origin, np.float64)) / sp).astype(np.int64)
+    ijk = (ijk0[:, None, :] + CORNERS[None].astype(np.int64)).reshape(-1, 3)
+    if np.any(ijk < 0) or np.any(ijk >= shape):
+        raise ValueError("the surface table does not belong to this volume (cells outside it)")
+    lin = np.ravel_multi_index(ijk.T, values.shape)
+    uniq, inv = np.unique(lin, return_inverse=True)
+    p = np.stack(np.unravel_index(uniq, values.shape), axis=1)
+
+    def at(d):
+        q = np.clip(p + np.asarray(d), 0, shape - 1)
+        return values[q[:, 0], q[:, 1], q[:, 2]].astype(np.float64)
+
+    f0 = at((0, 0, 0))
+    e = np.eye(3, dtype=np.int64)
+    g = np.stack([(at(e[a]) - at(-e[a])) / (2 * sp[a]) for a in range(3)], axis=1)
+    h = np.empty((p.shape[0], 3, 3))
+    for a in range(3):
+        h[:, a, a] = (at(e[a]) - 2 * f0 + at(-e[a])) / sp[a] ** 2
+        for b in range(a + 1, 3):
+            v = at(e[a] + e[b]) - at(e[a] - e[b]) - at(e[b] - e[a]) + at(-e[a] - e[b])
+            h[:, a, b] = h[:, b, a] = v / (4 * sp[a] * sp[b])
+    gn = np.linalg.norm(g, axis=1)
+    ok = gn > 0
+    n = np.where(ok[:, None], g / np.where(ok, gn, 1.0)[:, None], 0.0)
+    proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+    s = proj @ h @ proj
+    kappa = np.where(ok, np.abs(np.linalg.eigvalsh(s)).max(axis=1) / np.where(ok, gn, 1.0), 0.0)
+    return kappa, ok, inv, uniq
+
+
+def curvature_radius(
+    vol,
+    surf: Isosurface,
+    radius: float,
+    lam: float = 8.0,
+    *,
+    quantile: float = 0.95,
+    grade: float | None = None,
+) -> np.ndarray:
+    """Curvature-driven radius field for adaptive sampling, (M, 8) in the normalised unit.
+
+    At each grid vertex of the surface's cells the maximal principal curvature
+    ``kappa`` of the level set through it is computed from central differences
+    of the volume (gradient ``g`` and Hessian ``H``: the eigenvalues of
+    ``P H P / |g|`` with ``P = I - n n^T``). The radius is ``r * kappa_q / kappa``
+    clipped to ``[r, lam r]``, where ``kappa_q`` is the ``quantile`` of
+    ``kappa`` over those vertices: the most curved ``1 - quantile`` get ``r``,
+    flatter parts up to ``lam r``. Pass it as ``poisson_disk(..., adaptive=...)``.
+
+    ``grade`` (optional, > 0) limits how fast the radius may grow: the field is
+    lowered to the largest one with ``r(x) <= r(y) + grade * |x - y|`` between
+    neighbouring grid vertices (a size-field gradation, as in mesh generation).
+    Curvature from noisy CT changes abruptly; a graded field keeps neighbouring
+    disks of similar size, which is what keeps the restricted Delaunay
+    triangles' angles away from 0 (e.g. ``grade=0.2``).
+
+    >>> import isojax
+    >>> vol = isojax.examples.torus(32)
+    >>> surf = isojax.isosurface(vol, 0.0)
+    >>> field = isojax.curvature_radius(vol, surf, 0.05, 4.0)
+    >>> field.shape == (surf.num_cells, 8), bool((field >= 0.05 - 1e-9).all())
+    (True, True)
+    """
+    r, lam = check_radius(radius), check_lam(lam)
+    if not 0 < quantile <= 1:
+        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
+    kappa, ok, inv, uniq = _vertex_curvature(vol, surf)
+    kappa = kappa * vol.scale  # per normalised unit
+    kq = float(np.quantile(kappa[ok], quantile)) if np.any(ok) else 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rad = np.where(kappa > 0, r * kq / kappa, lam * r)
+    rad = np.clip(np.nan_to_num(rad, nan=lam * r, posinf=lam * r), r, lam * r)
+    if grade is not None:
+        grade = float(grade)
+        if not (math.isfinite(grade) and grade > 0):
+            raise ValueError(
+                f"grade must be a positive number (radius growth per unit), got {grade}"
+            )
+        rad = _graded(rad, uniq, vol, grade)
+    return rad[inv].reshape(-1, 8)
+
+
+def _graded(rad, lin, vol, grade):
+    """Lower ``rad`` (at grid vertices ``lin``, sorted) until ``r_i <= r_j + grade d_ij``
+    for every pair of 26-neighbours in the set (d in the normalised unit): the largest
+    such field below ``rad`` (a shortest-path problem; Gauss-Seidel sweeps, forward and
+    backward, in numba, until nothing changes)."""
+    shape = np.asarray(vol.values.shape)
+    sp = np.asarray(vol.spacing, np.float64) / vol.scale
+    ijk = np.stack(np.unravel_index(lin, tuple(shape)), axis=1)
+    src, dst, step = [], [], []
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        if d == (0, 0, 0):
+            continue
+        q = ijk + np.asarray(d)
+        inb = np.all((q >= 0) & (q < shape), axis=1)
+        ql = np.ravel_multi_index(tuple(np.clip(q, 0, shape - 1).T), tuple(shape))
+        j = np.minimum(np.searchsorted(lin, ql), lin.size - 1)
+        hit = inb & (lin[j] == ql)
+        src.append(np.flatnonzero(hit))
+        dst.append(j[hit])
+        step.append(np.full(int(hit.sum()), grade * float(np.linalg.norm(np.asarray(d) * sp))))
+    src, dst, step = np.concatenate(src), np.concatenate(dst), np.concatenate(step)
+    order = np.argsort(src, kind="stable")
+    return _relax(np.array(rad, np.float64), src[order], dst[order], step[order])
+
+
+@numba.njit(cache=True, nogil=True)
+def _relax(rad, src, dst, step):
+    n = src.size
+    changed = True
+    while changed:
+        changed = False
+        for k in range(n):  # forward
+            v = rad[dst[k]] + step[k]
+            if v < rad[src[k]]:
+                rad[src[k]] = v
+                changed = True
+        for k in range(n - 1, -1, -1):  # backward
+            v = rad[dst[k]] + step[k]
+            if v < rad[src[k]]:
+                rad[src[k]] = v
+                changed = True
+    return rad
+
+
+# ----------------------------------------------------------------------------- public API
