@@ -402,5 +402,27 @@ def draw_given(seeds, start_lo, *, batch):
     return tuple(unit(stream(seeds, k, lo, jnp.uint32(0))) for k in ks)
 
 
+def bucket(x: int, steps: tuple = (1,)) -> int:
+    """The smallest size ``>= x`` of the form ``s * 2**k`` with ``s`` in ``steps``.
+
+    Eager entry points round data-dependent sizes (table slots, proposals per
+    region) up to these buckets, so that new data of a similar size reuses the
+    compiled executables (docs/design.md §3). ``steps=(1, 1.5)`` wastes at most a
+    third, ``(1,)`` (powers of two) at most a half.
+    """
+    x = max(1, int(x))
+    p = 1 << max(0, (x - 1).bit_length() - 1)  # the largest power of two below x (or 1)
+    return min(c for st in steps for c in (math.ceil(st * p), math.ceil(2 * st * p)) if c >= x)
+
+
+def to_device(x, dtype=None) -> jax.Array:
+    """A host array on the default device, without a compile.
+
+    ``jnp.asarray`` of a numpy array compiles a small staging executable for each
+    new shape (tens of ms each); ``jax.device_put`` does not.
+    """
+    return jax.device_put(np.asarray(x, dtype))
+
+
 def to_numpy(x) -> np.ndarray:
     return np.asarray(jax.device_get(x))

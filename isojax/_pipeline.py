@@ -87,11 +87,11 @@ class BoxRows:
         s[:n] = size
         q, _ = chart_choice(size[0])
         return cls(
-            jnp.asarray(v),
-            jnp.asarray(s),
+            K.to_device(v),
+            K.to_device(s),
             jnp.int32(n),
-            jnp.asarray(q, jnp.float32),
-            jnp.asarray(np.asarray(bounds, np.float32)),
+            K.to_device(q, np.float32),
+            K.to_device(bounds, np.float32),
             log2,
         )
 

@@ -44,7 +44,15 @@ import numpy as np
 from . import _kernels as K
 from ._streams import Mix, Stream, interior_uniforms, stream, triple32, unit
 
-__all__ = ["Gradient", "GradConfig", "Integrand", "corner_grads", "interior_value", "make_config"]
+__all__ = [
+    "Gradient",
+    "GradConfig",
+    "Integrand",
+    "corner_grads",
+    "interior_value",
+    "make_config",
+    "proposals_per_region",
+]
 
 # lanes (proposals) per lax.map chunk: a few dozen values per lane are alive at once
 _LANES_PER_CHUNK = 1 << 16
@@ -516,11 +524,20 @@ def interior_value(seeds, corners, origin, size, level, valid, params, fp, cfg):
     return jnp.sum(jax.lax.map(lambda x: fn(*x), xs), axis=0)
 
 
-def make_config(m: int, n: int, *, batches: int, crease: int | None = None) -> GradConfig:
-    """Sizes for ``n`` interior proposals over ``m`` cells in ``batches`` batches."""
-    per = max(1, -(-n // (3 * m * batches)))
+def proposals_per_region(n: int, cells: int, *, batches: int, bucketed: bool) -> int:
+    """Interior proposals per (cell, chart) region and batch for ``n`` over ``cells`` cells.
+
+    ``bucketed``: rounded up to a size bucket (:func:`isojax._kernels.bucket`, at most
+    1.5x), so that eager calls on new data of a similar size reuse their executables.
+    """
+    per = max(1, -(-n // (3 * max(cells, 1) * batches)))
     if batches == 1:
         per = max(2, per)
+    return K.bucket(per, (1, 1.5)) if bucketed else per
+
+
+def make_config(m: int, per: int, *, batches: int, crease: int | None = None) -> GradConfig:
+    """Sizes for ``per`` interior proposals per region and batch over ``m`` table slots."""
     ns = crease if crease is not None else max(1, -(-per // 2))
     lanes = batches * max(3 * per, 12 * ns)
     chunk = max(1, min(m, _LANES_PER_CHUNK // lanes))

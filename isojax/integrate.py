@@ -38,6 +38,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from . import _kernels as K
 from . import gradients as G
+from . import surface as _surface
 from ._streams import Salt, derive, interior_uniforms, seeds_from_key
 from ._validate import check_integrand, check_integrate_options
 from .gradients import Gradient
@@ -119,11 +120,13 @@ def integrate(
     check_integrate_options(weights, regions)
     if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
         raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
-    m = surf.num_cells
+    surf, cells = _bucketed(surf)
+    m = surf.num_slots
     if m == 0:
         z = jnp.zeros((), jnp.float32)
         return Estimate(z, z, jnp.zeros((), jnp.int32))
-    per_region = max(2, -(-n // (3 * m)))
+    bucketed = cells is not None
+    per_region = G.proposals_per_region(n, cells if bucketed else m, batches=1, bucketed=bucketed)
     chunk = max(1, min(m, _LANES_PER_CHUNK // (3 * per_region)))
     seeds = seeds_from_key(key)
     fp, allp = (
@@ -139,10 +142,28 @@ def integrate(
         f=fp,
         weights=weights,
         regions=regions,
-        grad=G.make_config(m, n, batches=1),
+        grad=G.make_config(m, per_region, batches=1),
     )
     count = jnp.sum(surf.valid, dtype=jnp.int32) * (3 * per_region)
     return Estimate(value, jnp.sqrt(var), count)
+
+
+def _is_traced(surf: Isosurface) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(surf))
+
+
+def _bucketed(surf: Isosurface):
+    """An eager table padded to a bucketed number of slots, and its real cell count.
+
+    Padding rows are invalid and contribute exactly 0, and every real cell keeps its
+    row and so its random streams: the estimate is that of the unpadded table with
+    the same proposals per region. A traced table (built under ``jit`` with a fixed
+    ``capacity``) is returned as is, with ``None``: its shapes are already fixed.
+    """
+    if _is_traced(surf):
+        return surf, None
+    cells = surf.num_boundary_cells
+    return _surface.padded(surf, K.bucket(surf.num_slots, (1, 1.5))), cells
 
 
 def _table(surf: Isosurface):
@@ -345,10 +366,10 @@ def _estimate_grad(key, vol, level, n, f, params, capacity, batches, crease=None
     The crease-free estimator (the pathwise derivative at fixed proposal
     rectangles) is biased; it is kept for the tests' negative control.
     """
-    surf = isosurface(vol, level, capacity=capacity)
+    surf, cells = _bucketed(isosurface(vol, level, capacity=capacity))
     est = integrate(key, surf, n, f, params=params)
     shape = vol.shape
-    m = surf.num_cells
+    m = surf.num_slots
     if m == 0:
         z = jnp.zeros((), jnp.float32)
         zg = jnp.zeros(shape, jnp.float32)
@@ -357,7 +378,10 @@ def _estimate_grad(key, vol, level, n, f, params, capacity, batches, crease=None
     if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
         raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
     fp, allp = G.hoist_closure(G.Integrand(f, params is not None), params)
-    cfg = G.make_config(m, n, batches=batches, crease=crease)
+    per = G.proposals_per_region(
+        n, m if cells is None else cells, batches=batches, bucketed=cells is not None
+    )
+    cfg = G.make_config(m, per, batches=batches, crease=crease)
     seeds = seeds_from_key(derive(key, Salt.GRADIENT))
     cells = _cells_on_grid(surf.origin, surf.size, vol)
     gv, gvs, gl, gls, gp, gps = _integrate_grad(

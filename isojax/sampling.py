@@ -185,7 +185,7 @@ def build_table(corners, origin, size, level, valid, opts: TableOptions) -> Regi
     def take(x, fill, i0, i1):
         out = np.full((chunk,) + x.shape[1:], fill, np.float32 if x.dtype != bool else bool)
         out[: i1 - i0] = x[i0:i1]
-        return jnp.asarray(out)
+        return K.to_device(out)
 
     # dispatch every chunk first (JAX runs them asynchronously), then collect
     launched = []
@@ -220,11 +220,11 @@ def build_table(corners, origin, size, level, valid, opts: TableOptions) -> Regi
     cols = np.zeros((K.ROW, 1 << log2), np.float32)
     cols[:, : rows.shape[0]] = rows.T
     return RegionTable(
-        cols=tuple(jnp.asarray(c) for c in cols),
+        cols=tuple(K.to_device(c) for c in cols),
         weight=weight,
         cell=np.concatenate(cell_l),
-        prob=jnp.asarray(prob),
-        alias=jnp.asarray(alias),
+        prob=K.to_device(prob, np.float32),
+        alias=K.to_device(alias, np.int32),
         log2_slots=log2,
         weights=opts.weights,
         regions=opts.regions,
@@ -386,7 +386,7 @@ def _stratified(key, table, seeds, n, opts, progress, normals):
         if part.size < chunk:
             part = np.concatenate([part, np.full(chunk - part.size, -1, np.int32)])
         xi, eta, u = K.draw_given(seeds, jnp.uint32(s & 0xFFFFFFFF), batch=chunk)
-        part = jnp.asarray(part)
+        part = K.to_device(part)
         point, normal, codes, phi = K.evaluate_batch(
             K.gather_rows(table.cols, part),
             part,

@@ -59,7 +59,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _kernels as K
 from . import _pipeline as pipe
 from . import chunked as _chunked
 from . import surface as _surface
@@ -189,15 +188,7 @@ def _chunk_surface(block, offset, where: _Where, multiple=None):
         cap = max(_MIN_CELLS, 1 << (m - 1).bit_length())
     else:
         cap = -(-m // multiple) * multiple
-    pad = _surface._pad
-    return dataclasses.replace(
-        surf,
-        origin=jnp.asarray(pad(K.to_numpy(surf.origin), cap)),
-        size=jnp.asarray(pad(K.to_numpy(surf.size), cap, 1)),
-        corners=jnp.asarray(pad(K.to_numpy(surf.corners), cap)),
-        valid=jnp.asarray(pad(K.to_numpy(surf.valid), cap, False)),
-        scale=where.scale,
-    )
+    return dataclasses.replace(_surface.padded(surf, cap), scale=where.scale)
 
 
 def _summary_task(block, offset, where: _Where, key_data, cid, keep):

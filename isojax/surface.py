@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._kernels import to_device, to_numpy
 from .volume import Volume
 
 __all__ = ["Isosurface", "isosurface", "EmptySurfaceError"]
@@ -224,23 +225,34 @@ def isosurface(vol: Volume, level, *, capacity: int | None = None) -> Isosurface
     idx = _scan(values, c32)
     org, size, corners = _gather(values, idx, cell_shape, vol.spacing, vol.origin)
     m = idx.size
-    valid = np.ones(m, bool)
-    if capacity is not None:
-        if m > capacity:
-            raise ValueError(
-                f"the isosurface has {m} boundary cells, more than capacity={capacity}"
-            )
-        org, size, corners = _pad(org, capacity), _pad(size, capacity, 1), _pad(corners, capacity)
-        valid = _pad(valid, capacity, False)
-    return Isosurface(
-        origin=jnp.asarray(org),
-        size=jnp.asarray(size),
-        corners=jnp.asarray(corners),
-        level=jnp.asarray(c32, jnp.float32),
-        valid=jnp.asarray(valid),
-        overflow=jnp.asarray(False),
+    if capacity is not None and m > capacity:
+        raise ValueError(f"the isosurface has {m} boundary cells, more than capacity={capacity}")
+    surf = Isosurface(
+        origin=to_device(org, np.float32),
+        size=to_device(size, np.float32),
+        corners=to_device(corners, np.float32),
+        level=to_device(c32, np.float32),
+        valid=to_device(np.ones(m, bool)),
+        overflow=to_device(False),
         scale=vol.scale,
         level_shift=shift,
+    )
+    return surf if capacity is None else padded(surf, capacity)
+
+
+def padded(surf: Isosurface, capacity: int) -> Isosurface:
+    """A concrete table with ``capacity`` slots: its rows, then invalid padding rows."""
+    m = surf.num_slots
+    if capacity < m:
+        raise ValueError(f"capacity {capacity} is below the table's {m} slots")
+    if capacity == m:
+        return surf
+    return dataclasses.replace(
+        surf,
+        origin=to_device(_pad(to_numpy(surf.origin), capacity)),
+        size=to_device(_pad(to_numpy(surf.size), capacity, 1)),
+        corners=to_device(_pad(to_numpy(surf.corners), capacity)),
+        valid=to_device(_pad(to_numpy(surf.valid), capacity, False)),
     )
 
 
