@@ -2,6 +2,7 @@
 
 from . import analysis, chunked, examples, scale
 from ._allocator import keep_freed_memory
+from ._cache import enable_compilation_cache
 from .delaunay import close_surface, inside_of, restricted_delaunay
 from .gradients import Gradient
 from .integrate import Estimate, integrate, integrate_grad
@@ -30,6 +31,7 @@ __all__ = [
     "RegionTable",
     "SampleInfo",
     "Volume",
+    "enable_compilation_cache",
     "coverage",
     "curvature_radius",
     "examples",

@@ -659,17 +659,11 @@ def _enable_compilation_cache() -> None:
     ``ISOJAX_CACHE_DIR`` sets the folder (default ``~/.cache/isojax/jax``); an
     empty value turns the cache off.
     """
-    path = os.environ.get("ISOJAX_CACHE_DIR", str(Path.home() / ".cache" / "isojax" / "jax"))
-    if not path:
-        return
-    import jax
+    from ._cache import DEFAULT_CACHE_DIR, enable_compilation_cache
 
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-    except OSError:
-        pass  # an unwritable home only costs compile time
+    path = os.environ.get("ISOJAX_CACHE_DIR", str(DEFAULT_CACHE_DIR))
+    if path:
+        enable_compilation_cache(path)
 
 
 def main(argv=None) -> int:

@@ -155,3 +155,28 @@ def test_padding_does_not_change_the_estimate():
     # it spends at least n proposals, at most 1.5 n (the per-region bucket)
     assert n <= int(est.n) <= 1.5 * n + 6 * cells
     assert K.bucket(m, (1, 1.5)) > m  # (the padding really happened on this surface)
+
+
+def test_enable_compilation_cache_sets_the_cli_options(tmp_path):
+    # in a child process: the option is global, and this test process keeps its own
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, isojax; "
+        f"p = isojax.enable_compilation_cache({str(tmp_path / 'c')!r}); "
+        "print(p, jax.config.jax_compilation_cache_dir, "
+        "jax.config.jax_persistent_cache_min_compile_time_secs)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    path, cache_dir, min_time = out.stdout.split()
+    assert path == cache_dir == str(tmp_path / "c") and float(min_time) == 0.2
+    assert (tmp_path / "c").is_dir()
+    # and importing isojax alone sets nothing
+    out = subprocess.run(
+        [sys.executable, "-c", "import jax, isojax; print(jax.config.jax_compilation_cache_dir)"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert out.stdout.strip() == "None"
