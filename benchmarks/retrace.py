@@ -73,8 +73,8 @@ def per_call(vols, n, key):
         "sample": lambda v: isojax.sample(key, isojax.isosurface(v, 0.0), n)[0],
     }
     for name, fn in fns.items():
-        new = [timed(lambda v=v: fn(v)) for v in vols[:6]]
-        again = timed(lambda: fn(vols[5]))
+        new = [timed(lambda v=v, fn=fn: fn(v)) for v in vols[:6]]
+        again = timed(lambda fn=fn: fn(vols[5]))
         rows[name] = {
             "new_s": [round(t, 4) for t, _ in new],
             "new_compiles": [c for _, c in new],
@@ -157,7 +157,8 @@ def main(argv=None):
     for name in ("integrate", "integrate_grad"):
         r = res["loops"][name]
         print(
-            f"{name:<16} warm-up loop {r['warmup_loop_s']:.2f} s ({r['warmup_compiles']} compiles), "
+            f"{name:<16} warm-up loop {r['warmup_loop_s']:.2f} s "
+            f"({r['warmup_compiles']} compiles), "
             f"loop {r['loop_s']:.2f} s ({r['loop_compiles']} compiles), "
             f"vmap {r['vmap_s']:.2f} s (+compile {r['vmap_compile_and_first_s']:.1f} s): "
             f"{r['ratio']:.2f}x  [target <= 2x]"
