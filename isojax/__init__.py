@@ -1,19 +1,53 @@
 """isojax: unbiased sampling, integration and meshing of trilinear isosurfaces in JAX."""
 
-from . import analysis, chunked, examples, scale
+import importlib
+
+from . import chunked, examples
 from ._allocator import keep_freed_memory
 from ._cache import enable_compilation_cache
-from .delaunay import close_surface, inside_of, restricted_delaunay
 from .gradients import Gradient
 from .integrate import Estimate, integrate, integrate_grad
 from .io import load, load_raw
-from .poisson import Coverage, PoissonDisk, PoissonDiskInfo, coverage, poisson_disk
-from .quality import marching_cubes, mesh_quality, point_mesh_distance, triangle_quality
 from .sampling import RegionTable, SampleInfo, region_table, sample, sample_with_normals
-from .sdf import mesh_sdf
-from .sizing import curvature_radius
 from .surface import EmptySurfaceError, Isosurface, isosurface
 from .volume import Volume
+
+# Imported on first use (PEP 562): they bring numba, scipy.spatial, trimesh and
+# scikit-image, which a sampling or integration run never needs (cold start).
+_LAZY = {
+    "analysis": ("analysis", None),
+    "scale": ("scale", None),
+    "close_surface": ("delaunay", "close_surface"),
+    "inside_of": ("delaunay", "inside_of"),
+    "restricted_delaunay": ("delaunay", "restricted_delaunay"),
+    "Coverage": ("poisson", "Coverage"),
+    "PoissonDisk": ("poisson", "PoissonDisk"),
+    "PoissonDiskInfo": ("poisson", "PoissonDiskInfo"),
+    "coverage": ("poisson", "coverage"),
+    "poisson_disk": ("poisson", "poisson_disk"),
+    "marching_cubes": ("quality", "marching_cubes"),
+    "mesh_quality": ("quality", "mesh_quality"),
+    "point_mesh_distance": ("quality", "point_mesh_distance"),
+    "triangle_quality": ("quality", "triangle_quality"),
+    "mesh_sdf": ("sdf", "mesh_sdf"),
+    "curvature_radius": ("sizing", "curvature_radius"),
+}
+
+
+def __getattr__(name):
+    try:
+        module, attr = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'isojax' has no attribute {name!r}") from None
+    mod = importlib.import_module(f".{module}", __name__)
+    value = mod if attr is None else getattr(mod, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __version__ = "0.1.0"
 

@@ -77,7 +77,11 @@ def integrate(
     surf : Isosurface
         May be traced: build it inside ``jit``/``vmap`` with a fixed ``capacity``.
     n : int
-        Total number of proposals (static).
+        Number of proposals (static), spread evenly over the (cell, chart) regions.
+        An eager call rounds the proposals per region up to a size bucket (at most
+        1.5x) and pads the table to a bucketed number of slots, so that surfaces of
+        a similar size share one compiled kernel; ``Estimate.n`` reports the
+        proposals made. A traced table (``capacity``) spreads ``n`` over its slots.
     f : callable, optional
         ``f(p, normal) -> scalar`` for one world point ``p`` (3,) and its unit
         normal (3,), in ``jax.numpy``; vmapped over points.
