@@ -84,9 +84,12 @@ def integrate(
         proposals made. A traced table (``capacity``) spreads ``n`` over its slots.
     f : callable, optional
         ``f(p, normal) -> scalar`` for one world point ``p`` (3,) and its unit
-        normal (3,), in ``jax.numpy``; vmapped over points.
+        normal (3,), in ``jax.numpy``; vmapped over points. Static: each new
+        function object compiles anew, so define it once, outside a loop (pass
+        changing values as ``params``).
     weights : {"continuous", "step"}
-        Chart partition of unity (see :func:`isojax.sample`).
+        Chart partition of unity (see :func:`isojax.sample`). ``weights`` and
+        ``regions`` are static (part of the compiled program).
     regions : {"bbox", "face"}
         Proposal rectangles: the exact chart bounding box (default) or the
         whole cell face (the paper's).

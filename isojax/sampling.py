@@ -286,7 +286,8 @@ def sample(
         ``density(p) -> float in [0, 1]`` of one world point ``p`` of shape (3,),
         written with ``jax.numpy`` (it is vmapped and jitted). Points are then
         distributed with density proportional to it. Values outside [0, 1] raise
-        ``ValueError``.
+        ``ValueError``. Static, like ``weights``, ``regions`` and ``tiles``: a new
+        function object compiles anew (define it once, outside a loop).
     weights : {"continuous", "step"}
         The partition of unity over the three charts. ``"continuous"`` (default)
         is ``phi_i = |n_i| / sum_j |n_j|``: the same proof as the paper's
