@@ -164,13 +164,16 @@ def _bucketed(surf: Isosurface):
 
     Padding rows are invalid and contribute exactly 0, and every real cell keeps its
     row and so its random streams: the estimate is that of the unpadded table with
-    the same proposals per region. A traced table (built under ``jit`` with a fixed
-    ``capacity``) is returned as is, with ``None``: its shapes are already fixed.
+    the same proposals per region. A traced table, or one that already has padding
+    (built with a ``capacity``: the caller chose the shapes), is returned as is,
+    with ``None``: ``n`` is then spread over its slots.
     """
     if _is_traced(surf):
         return surf, None
     cells = surf.num_boundary_cells
-    return _surface.padded(surf, K.bucket(surf.num_slots, (1, 1.5))), cells
+    if cells != surf.num_slots:
+        return surf, None
+    return _surface.padded(surf, K.bucket(cells, (1, 1.5))), cells
 
 
 def _table(surf: Isosurface):
