@@ -230,7 +230,9 @@ def main(argv=None):
     out["load_after"] = loadavg()
     print(f"# load after: {out['load_after']}")
     if a.out:
-        with open(a.out, "w") as fh:
+        from isojax._atomic import atomic_open
+
+        with atomic_open(a.out, "w") as fh:  # complete or absent, never partial
             json.dump(out, fh, indent=1)
 
 

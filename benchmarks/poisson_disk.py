@@ -43,6 +43,8 @@ import numpy as np
 # helpers shared with the sampling benchmark (same folder)
 from sampling import DATA, best_of, loadavg, machine, timed
 
+from isojax._atomic import atomic_open
+
 INPUTS = {
     # name -> (file under DATA or None for the analytic torus, level)
     "torus256": (None, 0.0),
@@ -445,7 +447,8 @@ def main(argv=None):
             "total_s": total,
         }
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(doc, indent=2))
+        with atomic_open(args.out, "w") as f:  # complete or absent, never partial
+            f.write(json.dumps(doc, indent=2))
         print(f"wrote {args.out}")
     return results
 

@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from isojax._atomic import atomic_open
+
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 BUNNY = DATA / "bunny_ct_half.nrrd"
 BUNNY_LEVEL = 1000.0
@@ -384,7 +386,8 @@ def main(argv=None):
             "total_s": total,
         }
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(doc, indent=2))
+        with atomic_open(args.out, "w") as f:  # complete or absent, never partial
+            f.write(json.dumps(doc, indent=2))
         print(f"wrote {args.out}")
     return results
 

@@ -245,7 +245,9 @@ def main():
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if args.out:
-        with open(args.out, "w") as f:
+        from isojax._atomic import atomic_open
+
+        with atomic_open(args.out, "w") as f:  # complete or absent, never partial
             json.dump(out, f, indent=1)
 
 

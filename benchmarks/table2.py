@@ -55,6 +55,7 @@ import numpy as np
 from sampling import DATA, loadavg, machine, timed
 
 import isojax
+from isojax._atomic import atomic_open
 
 HERE = Path(__file__).resolve().parent
 CT = {
@@ -124,7 +125,8 @@ def load_input(name: str, res: int):
     else:
         dt, vol = timed(lambda: mesh_sdf(path, res))
         cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, values=vol.values, spacing=vol.spacing, origin=vol.origin)
+        with atomic_open(cache) as f:  # a killed run must not leave a broken cache
+            np.savez(f, values=vol.values, spacing=vol.spacing, origin=vol.origin)
         note = f"built in {dt:.1f} s"
     return vol, 0.0, "below", f"SDF of {MESHES[name]} {vol.shape} ({note}), level 0"
 
@@ -413,10 +415,9 @@ def main(argv=None):
         f"Table 2 ({datetime.date.today()}; {info['cpu_count']} CPUs, {info['cpu_model']}; "
         f"r = {RADIUS}, SDF at {args.res})\n\n"
     )
-    (args.out / "table2.md").write_text(
-        header + md + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
-    )
-    with open(args.out / "table2.csv", "w", newline="") as f:
+    with atomic_open(args.out / "table2.md", "w") as f:
+        f.write(header + md + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n")
+    with atomic_open(args.out / "table2.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_KEYS, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)

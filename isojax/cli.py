@@ -13,12 +13,16 @@
     isojax mesh   VOLUME [--level C] -r R [--adaptive [--lam L] [--grade G]] [--close]
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
                   -o OUT.(ply|obj|stl|off) [--quiet]
-    isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json]
+    isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json] [-o OUT.json]
     isojax examples
 
 ``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
 example (then ``--level`` defaults to the example's isovalue). User errors are
 reported as ``isojax: error: <message>`` on stderr with exit code 2.
+
+Every output is written to a temporary file in the output's folder and renamed
+onto its name when complete: a failed or killed run leaves the previous file, if
+any, as it was, never a partial one.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from ._atomic import atomic_open
 
 __all__ = ["main"]
 
@@ -248,6 +254,13 @@ def _build_parser() -> argparse.ArgumentParser:
         "--refine", type=int, default=4, metavar="K", help="reference refinement (default 4)"
     )
     pq.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    pq.add_argument(
+        "-o",
+        "--output",
+        default=None,
+        metavar="OUT.json",
+        help="also write the statistics as JSON to this file (complete or not at all)",
+    )
     pq.set_defaults(func=_cmd_quality)
 
     pe = sub.add_parser("examples", help="list the built-in example volumes")
@@ -351,7 +364,11 @@ def _output_format(path: str, formats=OUTPUT_FORMATS, what: str = "output") -> s
 
 
 def write_ply(path, points: np.ndarray, normals: np.ndarray | None = None, **scalars) -> None:
-    """Binary little-endian PLY point cloud: float x y z [nx ny nz] [scalars...]."""
+    """Binary little-endian PLY point cloud: float x y z [nx ny nz] [scalars...].
+
+    Like every output of the CLI, written to a temporary file beside ``path`` and
+    renamed onto it when complete (:mod:`isojax._atomic`).
+    """
     n = int(points.shape[0])
     names = list("xyz") + (["nx", "ny", "nz"] if normals is not None else []) + list(scalars)
     rec = np.empty(n, dtype=[(c, "<f4") for c in names])
@@ -367,7 +384,7 @@ def write_ply(path, points: np.ndarray, normals: np.ndarray | None = None, **sca
         "comment written by isojax\n"
         f"element vertex {n}\n" + "".join(f"property float {c}\n" for c in names) + "end_header\n"
     )
-    with open(path, "wb") as f:
+    with atomic_open(path) as f:
         f.write(header.encode("ascii"))
         rec.tofile(f)
 
@@ -376,12 +393,13 @@ def _write(path: str, fmt: str, points, normals, level: float) -> None:
     points = np.asarray(points, np.float32)
     normals = np.asarray(normals, np.float32)
     if fmt == ".npz":
-        with open(path, "wb") as f:  # a file object: numpy appends nothing to the name
+        with atomic_open(path) as f:  # a file object: numpy appends nothing to the name
             np.savez(f, points=points, normals=normals, level=np.float64(level))
     elif fmt == ".ply":
         write_ply(path, points, normals)
     else:
-        np.savetxt(path, np.concatenate([points, normals], axis=1), fmt="%.7g")
+        with atomic_open(path) as f:
+            np.savetxt(f, np.concatenate([points, normals], axis=1), fmt="%.7g")
 
 
 class _Progress:
@@ -504,7 +522,7 @@ def _cmd_poisson(args) -> int:
     points = np.asarray(pd.points, np.float32)
     radii = np.asarray(pd.radii, np.float32)
     if fmt == ".npz":
-        with open(args.output, "wb") as f:
+        with atomic_open(args.output) as f:
             np.savez(
                 f,
                 points=pd.points,
@@ -515,7 +533,8 @@ def _cmd_poisson(args) -> int:
     elif fmt == ".ply":
         write_ply(args.output, points, radius=radii)
     else:
-        np.savetxt(args.output, np.concatenate([points, radii[:, None]], axis=1), fmt="%.9g")
+        with atomic_open(args.output) as f:
+            np.savetxt(f, np.concatenate([points, radii[:, None]], axis=1), fmt="%.9g")
     state = "maximal" if info.maximal else f"NOT maximal: {info.remaining} fragments left"
     print(
         f"{info.count} points -> {args.output} (r = {info.radius:.6g} normalised, "
@@ -562,7 +581,8 @@ def _cmd_mesh(args) -> int:
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
     mesh = isojax.restricted_delaunay(pd, surf, inside=inside)
-    mesh.export(args.output, file_type=fmt[1:])
+    with atomic_open(args.output) as f:
+        mesh.export(file_obj=f, file_type=fmt[1:])
     md = mesh.metadata
     tq = isojax.triangle_quality(mesh.vertices, mesh.faces)
     print(
@@ -606,6 +626,8 @@ def _cmd_quality(args) -> int:
 
     if args.reference is None and (args.level is not None or args.spacing is not None):
         raise CLIError("--level and --spacing describe the --reference volume: give it too")
+    if args.output is not None:
+        _output_format(args.output, (".json",), "statistics")
     mesh = _load_mesh(args.mesh)
     ref = None
     if args.reference is not None:
@@ -614,6 +636,9 @@ def _cmd_quality(args) -> int:
         )
         ref = isojax.marching_cubes(surf, refine=args.refine)
     q = isojax.mesh_quality(mesh, reference=ref)
+    if args.output is not None:
+        with atomic_open(args.output, "w") as f:
+            json.dump(q, f, indent=1)
     if args.json:
         print(json.dumps(q, indent=1))
         return 0

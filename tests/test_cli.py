@@ -317,3 +317,130 @@ def test_python_dash_m():
     )
     assert proc.returncode == 0, proc.stderr
     assert "sphere" in proc.stdout and "torus" in proc.stdout
+
+
+# --------------------------------------------------------------------------- outputs are atomic
+
+
+def _strays(folder):
+    from isojax._atomic import TEMP_MARK
+
+    return sorted(p.name for p in folder.iterdir() if TEMP_MARK in p.name)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sample", "sphere", "--level", 100, "-n", 10],
+        ["poisson-disk", "sphere", "--level", -100, "-r", 0.1],
+        ["mesh", "sphere", "--level", 100, "-r", 0.1],
+    ],
+)
+def test_failed_run_leaves_existing_output_unchanged(tmp_path, capsys, argv):
+    out = tmp_path / "out.ply"
+    old = b"ply\nan earlier, complete result that must survive\n" + bytes(range(256))
+    out.write_bytes(old)
+    code, _, err = run(capsys, *argv, "-o", out, "-q")
+    assert code == 2 and "no boundary cells" in err
+    assert out.read_bytes() == old and _strays(tmp_path) == []
+
+
+def test_error_while_writing_leaves_existing_output_unchanged(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out.xyz"
+    out.write_text("old\n")
+
+    def broken_savetxt(f, *a, **k):
+        f.write(b"1 2 3 partial")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(np, "savetxt", broken_savetxt)
+    code, _, err = run(capsys, "sample", "sphere", "-n", 100, "-o", out)
+    assert code == 2 and "No space left" in err
+    assert out.read_text() == "old\n" and _strays(tmp_path) == []
+    monkeypatch.undo()
+    assert run(capsys, "sample", "sphere", "-n", 100, "-o", out)[0] == 0
+    assert np.loadtxt(out).shape == (100, 6) and _strays(tmp_path) == []
+
+
+def test_quality_json_output(tmp_path, capsys):
+    mesh = tmp_path / "m.ply"
+    assert run(capsys, "mesh", "sphere", "-r", 0.1, "-o", mesh, "-q")[0] == 0
+    out = tmp_path / "q.json"
+    code, _, err = run(capsys, "quality", mesh, "-o", out)
+    assert code == 0, err
+    assert __import__("json").loads(out.read_text())["euler"] == 2
+    code, _, err = run(capsys, "quality", mesh, "-o", tmp_path / "q.txt")
+    assert code == 2 and "statistics format" in err
+
+
+def test_killed_write_leaves_no_partial_output(tmp_path):
+    """SIGKILL at several moments of a long write: no output or a complete one, never partial."""
+    import os
+    import signal
+    import time
+
+    from isojax._atomic import TEMP_MARK
+
+    n = 200_000
+    out = tmp_path / "big.xyz"
+    env = dict(os.environ, ISOJAX_CACHE_DIR=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, "-m", "isojax", "sample", "sphere", "-n", str(n), "-q", "-o", str(out)]
+
+    def temp_size():
+        for p in tmp_path.iterdir():
+            if p.name.startswith(".big.xyz" + TEMP_MARK):
+                try:
+                    return p.stat().st_size
+                except FileNotFoundError:
+                    return None
+        return None
+
+    def complete(path):
+        data = np.loadtxt(path)
+        return data.shape == (n, 6)
+
+    def kill_when(ready, old):
+        """Start a run, SIGKILL it once ``ready()`` holds; return the temp size at the kill."""
+        if old is None:
+            out.unlink(missing_ok=True)
+        else:
+            out.write_bytes(old)
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        t0, at_kill = time.monotonic(), None
+        try:
+            while proc.poll() is None and time.monotonic() - t0 < 240:
+                size = temp_size()
+                if ready(time.monotonic() - t0, size):
+                    at_kill = size
+                    proc.send_signal(signal.SIGKILL)
+                    break
+                time.sleep(0.002)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=60)
+            proc.stderr.close()
+        # the name holds the previous file, or nothing, or a complete result
+        if out.exists():
+            assert out.read_bytes() == old or complete(out), "a partial output under the name"
+        else:
+            assert old is None
+        for p in tmp_path.iterdir():  # SIGKILL may leave the hidden temporary file, nothing else
+            assert p.name in ("cache", "big.xyz") or TEMP_MARK in p.name, p.name
+            if TEMP_MARK in p.name:
+                p.unlink()
+        return at_kill
+
+    old = b"an earlier complete result\n"
+    kill_when(lambda t, size: t > 1.0, None)  # while starting up
+    first = kill_when(lambda t, size: size is not None, None)  # as the temp file appears
+    mid = kill_when(lambda t, size: size is not None and size > 0, old)  # writing
+    late = kill_when(lambda t, size: size is not None and size > 4_000_000, old)  # well into it
+    # the kills landed during the write (a non-atomic writer would have left these
+    # partial files under the output's name)
+    assert [first, mid, late].count(None) <= 1, (first, mid, late)
+    assert late is None or late < 40 * n  # an xyz line is ~ 60 bytes: the write was unfinished
+    # and an uninterrupted run gives the complete file, with no temporary left
+    proc = subprocess.run(cmd, env=env, capture_output=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert complete(out) and _strays(tmp_path) == []

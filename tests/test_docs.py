@@ -16,6 +16,7 @@ MODULES = [
     "isojax.delaunay",
     "isojax.quality",
     "isojax.sdf",
+    "isojax._atomic",
 ]
 
 
