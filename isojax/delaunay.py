@@ -41,6 +41,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from . import _frame
 from . import _kernels as K
 from ._rdt import facets as _facets
 from .poisson import PoissonDisk
@@ -177,7 +178,7 @@ def restricted_delaunay(
         raise TypeError(f"expected a PoissonDisk from isojax.poisson_disk, got {type(pd).__name__}")
     _check_surface(surf)
     sign = _sign(inside)
-    pts = np.asarray(pd.points, np.float64)
+    pts = _frame.from_world(_frame.of(surf), pd.points)  # scanner -> the cells' frame
     n = pts.shape[0]
     if n < 3:
         raise ValueError(f"need at least 3 samples to make a triangle, got {n}")
@@ -231,7 +232,7 @@ def restricted_delaunay(
         radius=float(pd.radius),
         seconds=time.perf_counter() - t0,
     )
-    return mesh
+    return _frame.mesh_to_world(_frame.of(surf), mesh, vertices=pd.points)
 
 
 def _topology(faces: np.ndarray, n: int, pts: np.ndarray, cells: _Cells, reach: float) -> dict:
@@ -304,4 +305,5 @@ def close_surface(vol: Volume, level, *, inside: str | None = None, width: int =
         else:
             outside = np.floor(outside) if sign < 0 else np.ceil(outside)
     padded = np.pad(values, int(width), mode="constant", constant_values=outside)
-    return Volume(padded, spacing=vol.spacing, origin=vol.origin - int(width) * vol.spacing)
+    shift = vol._world(vol.origin - int(width) * vol.spacing)  # one voxel out, along its axes
+    return Volume(padded, spacing=vol.spacing, origin=shift, direction=vol.direction)

@@ -588,6 +588,10 @@ def integrate_grad(
     if isinstance(batches, bool) or not isinstance(batches, int) or batches < 2:
         raise ValueError(f"batches must be an integer >= 2, got {batches!r}")
     _check_common(n, f, params)
+    from . import _frame
+
+    # the grid's orientation is an isometry: work aligned, f sees scanner coordinates
+    f, vol = _frame.world_fn(vol.frame, f, normals=True), vol.aligned()
     return _estimate(key, vol, level, n, f, params, capacity, batches)
 
 

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
+from . import _frame
 from . import _kernels as K
 from . import gradients as G
 from .surface import Isosurface
@@ -111,6 +112,7 @@ def integrate(
     if not isinstance(surf, Isosurface):
         raise TypeError(f"expected an isojax.Isosurface, got {type(surf).__name__}")
     _check_common(n, f, params)
+    f = _frame.world_fn(surf.frame, f, normals=True)  # f sees scanner points and normals
     if weights not in K.WEIGHTS:
         raise ValueError(f"weights must be one of {K.WEIGHTS}, got {weights!r}")
     if regions not in ("bbox", "face"):

@@ -9,8 +9,8 @@ suffix             reader, and where spacing / origin come from
 ``.npz``           array ``values`` (or the only array); optional arrays
                    ``spacing`` and ``origin`` (as written by :func:`save_npz`)
 ``.nrrd .nhdr``    ``pynrrd``; ``space directions`` (else ``spacings``),
-                   ``space origin``
-``.nii .nii.gz``   ``nibabel``; header zooms, the affine's translation column
+                   ``space origin``; orientation from the directions
+``.nii .nii.gz``   ``nibabel``; the affine (spacing, orientation, origin)
 ``.tif .tiff``     ``tifffile``; a multi-page stack, pages are z slices
 directory          every ``.tif``/``.tiff`` file in it, sorted by name, as z
                    slices
@@ -19,9 +19,10 @@ directory          every ``.tif``/``.tiff`` file in it, sorted by name, as z
 Headerless binary files are read with :func:`load_raw`, which needs the shape
 and dtype. Arrays are always returned indexed ``[x, y, z]``.
 
-Only axis-aligned grids can be represented by :class:`Volume`: the voxel size
-along each axis is taken from the file, but any rotation or axis flip in the
-file's orientation (NRRD ``space directions``, NIfTI affine) is *not* applied.
+A file's orientation (rotation and flips, NRRD ``space directions``, NIfTI
+affine) becomes the volume's ``direction``:
+results come out in the file's scanner coordinates. ``oriented=False`` keeps
+voxel-aligned coordinates instead. Sheared grids (gantry tilt) are refused.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from isojax import _frame
 from isojax import examples as _examples
 from isojax._atomic import atomic_open
 from isojax.volume import Volume
@@ -107,12 +109,14 @@ def _finite_vector(x, length: int | None = None) -> np.ndarray | None:
     return v
 
 
-def _volume(values, spacing, origin, override, path) -> Volume:
+def _volume(values, spacing, origin, override, path, direction=None) -> Volume:
     """Build the Volume, prefixing validation errors with the file name."""
     if override is not None:
         spacing = override
     try:
-        return Volume(_native(np.asarray(values)), spacing=spacing, origin=origin)
+        return Volume(
+            _native(np.asarray(values)), spacing=spacing, origin=origin, direction=direction
+        )
     except (TypeError, ValueError) as e:
         raise type(e)(f"{path}: {e}") from e
 
@@ -514,13 +518,27 @@ def _load_nrrd(path: Path, allow_outside: bool = False):
     mins = list(mins)[:ndim] if mins is not None else [None] * ndim
     mins += [None] * (ndim - len(mins))
 
-    arr, per_axis = _to_3d(arr, path, list(zip(spacing, mins, strict=True)))
-    spacing = [1.0 if s is None else s for s, _ in per_axis]
+    rows = list(directions)[:ndim] if directions is not None else [None] * ndim
+    rows += [None] * (ndim - len(rows))
+    arr, per_axis = _to_3d(arr, path, list(zip(spacing, mins, rows, strict=True)))
+    spacing = [1.0 if s is None else s for s, _, _ in per_axis]
 
     origin = _finite_vector(header.get("space origin"), length=3)
     if origin is None:
-        origin = [m if m is not None and np.isfinite(m) else 0.0 for _, m in per_axis]
-    return arr, spacing, origin
+        origin = [m if m is not None and np.isfinite(m) else 0.0 for _, m, _ in per_axis]
+    # orientation: column i is the unit direction of axis i in the header's `space`
+    vecs = [_finite_vector(r, length=3) for _, _, r in per_axis]
+    direction = None
+    if all(v is not None and np.linalg.norm(v) > 0 for v in vecs):
+        direction = np.stack([v / np.linalg.norm(v) for v in vecs], axis=1)
+        try:
+            direction = _frame.as_direction(direction)
+        except ValueError as e:
+            raise ValueError(
+                f"{path}: 'space directions' {np.stack(vecs).tolist()}: {e}; or load it "
+                "with oriented=False (axis-aligned, spacing from the vectors' lengths)"
+            ) from None
+    return arr, spacing, origin, direction
 
 
 def _read_nifti(path: Path):
@@ -594,7 +612,7 @@ def _read_nifti(path: Path):
         raise ValueError(f"{path}: not a readable NIfTI file ({e})") from e
 
 
-def _load_nifti(path: Path):
+def _load_nifti(path: Path, oriented: bool = True):
     img = _read_nifti(path)
     # dataobj keeps the stored dtype (e.g. int16) unless scl_slope/inter apply.
     try:
@@ -610,7 +628,17 @@ def _load_nifti(path: Path):
     zooms = [z if np.isfinite(z) and z > 0 else 1.0 for z in zooms]
     affine = img.affine
     origin = affine[:3, 3] if affine is not None else np.zeros(3)
-    return arr, zooms, origin
+    direction = None
+    if oriented and affine is not None and np.all(np.isfinite(affine)):
+        # nibabel's affine (sform, else qform): voxel -> RAS+ millimetres
+        try:
+            zooms, direction, _ = _frame.split_affine(affine, f"{path}: the NIfTI affine")
+        except ValueError as e:
+            raise ValueError(
+                f"{e}; or load it with oriented=False (axis-aligned, spacing from the "
+                "header's zooms)"
+            ) from None
+    return arr, zooms, origin, direction
 
 
 def _read_tiff(path: Path) -> np.ndarray:
@@ -678,7 +706,14 @@ def _load_tiff_dir(path: Path):
 # --------------------------------------------------------------------------- public API
 
 
-def load(path, *, spacing=None, key: str | None = None, allow_outside: bool = False) -> Volume:
+def load(
+    path,
+    *,
+    spacing=None,
+    key: str | None = None,
+    allow_outside: bool = False,
+    oriented: bool = True,
+) -> Volume:
     """Load a 3-D scan, or a built-in example, as a :class:`Volume`.
 
     Parameters
@@ -710,14 +745,21 @@ def load(path, *, spacing=None, key: str | None = None, allow_outside: bool = Fa
           in order of file name (digit runs compare as numbers, so
           ``s2.tif`` comes before ``s10.tif``).
 
-        Orientation is not applied: rotations, oblique axes and axis flips in
-        an NRRD or NIfTI header are ignored; only the voxel sizes (always
-        positive) and the origin are kept.
+        Orientation is applied: the NRRD ``space directions`` (unit vectors,
+        their lengths are the spacing) and ``space origin``, and the NIfTI
+        affine (sform, else qform, as nibabel picks), become the volume's
+        ``direction``, ``spacing`` and ``origin``, so every result is in the
+        file's scanner coordinates (NIfTI: RAS+ mm; NRRD: its ``space``, e.g.
+        LPS for ``left-posterior-superior``). A grid with shear is refused.
     spacing : 3 positive floats, or one, optional
         Voxel size along x, y, z (world units, e.g. mm). Replaces the spacing
         from the file; use it for formats without one (``.npy``, TIFF).
     key : str, optional
         For ``.npz`` and zarr groups only: the name of the array holding the volume.
+    oriented : bool
+        ``False``: ignore rotations and flips, keep only positive voxel sizes
+        and the origin (voxel-aligned coordinates, the behaviour before
+        orientation was supported; also loads sheared grids).
     allow_outside : bool
         Let an NRRD header's ``data file`` lie outside the header's folder.
         By default such a file (after resolving symbolic links) is refused
@@ -771,6 +813,7 @@ def load(path, *, spacing=None, key: str | None = None, allow_outside: bool = Fa
     if key is not None and _suffix(p) != ".npz":
         raise ValueError(f"key={key!r} only applies to .npz and zarr files, not {p.name!r}")
 
+    direction = None
     if p.is_dir():
         values, sp, origin = _load_tiff_dir(p)
     else:
@@ -781,9 +824,9 @@ def load(path, *, spacing=None, key: str | None = None, allow_outside: bool = Fa
         elif suffix == ".npz":
             values, sp, origin = _load_npz(p, key)
         elif suffix in (".nrrd", ".nhdr"):
-            values, sp, origin = _load_nrrd(p, allow_outside)
+            values, sp, origin, direction = _load_nrrd(p, allow_outside)
         elif suffix in (".nii", ".nii.gz"):
-            values, sp, origin = _load_nifti(p)
+            values, sp, origin, direction = _load_nifti(p, oriented)
         elif suffix in _TIFF_SUFFIXES:
             values, sp, origin = _load_tiff(p)
         else:
@@ -792,7 +835,7 @@ def load(path, *, spacing=None, key: str | None = None, allow_outside: bool = Fa
                 f"{', '.join(SUPPORTED_FORMATS)} and directories of TIFF slices "
                 "(use isojax.io.load_raw for headerless raw binary files)"
             )
-    return _volume(values, sp, origin, spacing, p)
+    return _volume(values, sp, origin, spacing, p, direction if oriented else None)
 
 
 _BYTE_ORDERS = {"little": "<", "big": ">", "native": "="}

@@ -61,6 +61,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _frame
 from . import _kernels as K
 from ._split import split_uniform
 from .sampling import (
@@ -567,7 +568,7 @@ def _radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> 
     size = K.to_numpy(surf.size)[cells].astype(np.float64)
     if callable(adaptive):
         pts = (org[:, None, :] + size[:, None, :] * _OFF[None]).reshape(-1, 3)
-        vals = np.asarray(adaptive(pts), dtype=np.float64)
+        vals = np.asarray(adaptive(_frame.to_world(_frame.of(surf), pts)), dtype=np.float64)
         if vals.shape not in ((pts.shape[0],), (pts.shape[0], 1)):
             raise ValueError(
                 f"the radius function returned shape {vals.shape} for {pts.shape[0]} points; "
@@ -826,9 +827,11 @@ def poisson_disk(
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
             raise ValueError(f"count must be a positive integer, got {count!r}")
-        return _count_mode(key, surf, int(count), adaptive, lam, weights, regions, tiles, progress)
+        out = _count_mode(key, surf, int(count), adaptive, lam, weights, regions, tiles, progress)
+        return _frame.result_to_world(_frame.of(surf), *out)
     r = _check_radius(radius)
-    return _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress)
+    out = _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress)
+    return _frame.result_to_world(_frame.of(surf), *out)  # samples in scanner coordinates
 
 
 def _poisson(key, surf, r, adaptive, lam, weights, regions, tiles, progress, fixed=None):
@@ -1030,7 +1033,7 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         got += pts.shape[0]
     x = np.concatenate(pts_l)[:n]
     reg = np.concatenate(reg_l)[:n]
-    tree = cKDTree(pd.points)
+    tree = cKDTree(_frame.from_world(_frame.of(surf), pd.points))  # x is in the aligned frame
     d, j = tree.query(x, k=1, workers=-1)
     if pd.field is None:
         rx = np.full(n, pd.radius * pd.scale)

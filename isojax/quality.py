@@ -21,6 +21,7 @@ import math
 import numba
 import numpy as np
 
+from . import _frame
 from .surface import EmptySurfaceError, Isosurface
 
 __all__ = [
@@ -205,7 +206,8 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
         (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     )
     vertices = o + positions[first] * hf
-    return trimesh.Trimesh(vertices=vertices, faces=faces[keep], process=False, validate=False)
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces[keep], process=False, validate=False)
+    return _frame.mesh_to_world(_frame.of(surf), mesh)  # scanner coordinates, faces outward
 
 
 def _brick_values(corners, weights, c, tol):

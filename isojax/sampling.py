@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _frame
 from . import _kernels as K
 from ._alias import alias_table
 from .surface import EmptySurfaceError, Isosurface
@@ -295,7 +296,11 @@ def sample_with_normals(
     progress: Callable[[int], None] | None = None,
 ):
     """Like :func:`sample`, also returning unit normals ``(n, 3)`` (gradient direction)."""
-    return _sample(key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, True)
+    density = _frame.world_fn(_frame.of(surf), density)  # user functions see scanner points
+    pts, nrm, info = _sample(
+        key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, True
+    )
+    return _frame.to_world(_frame.of(surf), pts), _frame.rotate(_frame.of(surf), nrm), info
 
 
 def sample(
@@ -363,10 +368,11 @@ def sample(
     >>> pts.shape, info.accepted
     ((1000, 3), 1000)
     """
+    density = _frame.world_fn(_frame.of(surf), density)  # user functions see scanner points
     pts, _, info = _sample(
         key, surf, n, density, mode, weights, regions, tiles, batch_size, progress, False
     )
-    return pts, info
+    return _frame.to_world(_frame.of(surf), pts), info
 
 
 def _sample(

@@ -194,6 +194,11 @@ def chunked(values, chunks=128, *, spacing=None, origin=None) -> ChunkedVolume:
     """
     _, da = _dask()
     if isinstance(values, Volume):
+        if values.direction is not None:
+            raise ValueError(
+                "isojax.scale works on axis-aligned volumes; this one has a scanner "
+                "orientation: pass vol.aligned() and map results with isojax._frame"
+            )
         spacing = values.spacing if spacing is None else spacing
         origin = values.origin if origin is None else origin
         values = values.values

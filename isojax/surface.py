@@ -52,6 +52,8 @@ class Isosurface:
     overflow : () bool, True if a fixed capacity dropped boundary cells
     scale : float (static), world length of the normalised unit (longest box edge)
     level_shift : float (static), how far ``level`` was moved off the data values
+    frame : tuple or None (static), the volume's orientation (``isojax._frame``):
+        cells are stored axis-aligned, results are mapped to scanner coordinates
     """
 
     origin: jax.Array
@@ -62,6 +64,7 @@ class Isosurface:
     overflow: jax.Array
     scale: float = dataclasses.field(default=1.0, metadata=dict(static=True))
     level_shift: float = dataclasses.field(default=0.0, metadata=dict(static=True))
+    frame: tuple | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     @property
     def num_cells(self) -> int:
@@ -230,6 +233,7 @@ def isosurface(vol: Volume, level, *, capacity: int | None = None) -> Isosurface
         overflow=jnp.asarray(False),
         scale=vol.scale,
         level_shift=shift,
+        frame=vol.frame,
     )
 
 
@@ -264,4 +268,5 @@ def _isosurface_traced(vol: Volume, level, capacity: int, cell_shape) -> Isosurf
         overflow=count > capacity,
         scale=vol.scale,
         level_shift=0.0,
+        frame=vol.frame,
     )

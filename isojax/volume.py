@@ -1,8 +1,13 @@
 """Scalar volumes on a regular grid and the paper's normalised unit.
 
 A :class:`Volume` is a 3-D array of samples ``values[i, j, k]`` at the world
-positions ``origin + (i, j, k) * spacing`` (x first, as NRRD and NIfTI store
-them). Between samples the field is the trilinear interpolant.
+positions ``origin + direction @ ((i, j, k) * spacing)`` (x first, as NRRD and
+NIfTI store them); ``direction`` is a rotation or flips (orthonormal, identity
+by default), so ``vol.affine`` is the scan's voxel-to-scanner matrix. Between
+samples the field is the trilinear interpolant. The kernels work in the
+*aligned* frame ``origin + (i, j, k) * spacing`` and every result is mapped
+through the isometry (:mod:`isojax._frame`); :meth:`Volume.aligned` drops the
+orientation for work in voxel-aligned coordinates.
 
 The paper quotes every radius in a *normalised* unit in which the longest edge
 of the volume's bounding box is 1. :meth:`Volume.to_unit` and
@@ -17,6 +22,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from . import _frame
 
 __all__ = ["Volume"]
 
@@ -89,21 +96,33 @@ class _Grid:
 
     @property
     def bounds(self) -> np.ndarray:
-        """``(2, 3)`` array: the bounding box's min and max corners, world units."""
-        return np.stack([self.origin, self.origin + self.extent])
+        """``(2, 3)`` array: min and max corners of the box around the grid, world units
+        (for an oriented volume, the axis-aligned box around its 8 corners)."""
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        pts = self._world(self.origin + corners * self.extent)
+        return np.stack([pts.min(axis=0), pts.max(axis=0)])
 
     @property
     def scale(self) -> float:
         """Longest bounding-box edge in world units: one normalised unit."""
         return float(self.extent.max())
 
+    @property
+    def frame(self) -> tuple | None:
+        """The orientation as stored on an Isosurface (``None``: axis-aligned)."""
+        return _frame.make(getattr(self, "direction", None), self.origin)
+
+    def _world(self, aligned) -> np.ndarray:
+        return _frame.to_world(self.frame, np.asarray(aligned, np.float64))
+
     def to_unit(self, points) -> np.ndarray:
-        """World points ``(..., 3)`` to the normalised unit (box at 0, longest edge 1)."""
-        return (np.asarray(points, dtype=np.float64) - self.origin) / self.scale
+        """World points ``(..., 3)`` to the normalised unit (grid's box at 0, along its
+        axes, longest edge 1)."""
+        return (_frame.from_world(self.frame, points) - self.origin) / self.scale
 
     def to_world(self, points) -> np.ndarray:
         """Normalised points ``(..., 3)`` back to world coordinates."""
-        return np.asarray(points, dtype=np.float64) * self.scale + self.origin
+        return self._world(np.asarray(points, dtype=np.float64) * self.scale + self.origin)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -120,6 +139,12 @@ class Volume(_Grid):
         handled exactly.
     origin : 3 floats
         World position of sample ``(0, 0, 0)``.
+    direction : 3x3 orthonormal matrix, optional
+        Column ``i`` is the world direction of voxel axis ``i`` (a rotation,
+        possibly with flips; the scan's orientation). Default: the identity.
+        Sample ``(i, j, k)`` is at ``origin + direction @ ((i, j, k) * spacing)``.
+        Results (points, normals, meshes) come out in these coordinates; shear
+        is refused. :meth:`from_affine` builds a volume from a 4x4 affine.
 
     >>> import numpy as np, isojax
     >>> vol = isojax.Volume(np.zeros((5, 4, 3)), spacing=(1.0, 2.0, 0.5))
@@ -130,14 +155,44 @@ class Volume(_Grid):
     values: np.ndarray
     spacing: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
     origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "values", _check_values(self.values))
         object.__setattr__(self, "spacing", _as_triple("spacing", self.spacing, positive=True))
         object.__setattr__(self, "origin", _as_triple("origin", self.origin, positive=False))
+        object.__setattr__(self, "direction", _frame.as_direction(self.direction))
+
+    @classmethod
+    def from_affine(cls, values, affine) -> Volume:
+        """A volume whose sample ``(i, j, k)`` is at ``affine @ (i, j, k, 1)``.
+
+        The 3x3 part must be a rotation/flips times per-axis spacing (no shear).
+
+        >>> import numpy as np, isojax
+        >>> vol = isojax.Volume.from_affine(np.zeros((3, 3, 3)), np.diag([-2.0, 3.0, 1.5, 1.0]))
+        >>> vol.spacing.tolist(), vol.bounds.tolist()
+        ([2.0, 3.0, 1.5], [[-4.0, 0.0, 0.0], [0.0, 6.0, 3.0]])
+        """
+        spacing, direction, origin = _frame.split_affine(affine)
+        return cls(values, spacing=spacing, origin=origin, direction=direction)
+
+    @property
+    def affine(self) -> np.ndarray:
+        """The 4x4 voxel-index-to-world matrix ``[[direction * spacing, origin], [0, 1]]``."""
+        a = np.eye(4)
+        d = np.eye(3) if self.direction is None else self.direction
+        a[:3, :3] = d * self.spacing
+        a[:3, 3] = self.origin
+        return a
+
+    def aligned(self) -> Volume:
+        """The same grid without its orientation: voxel ``(i, j, k)`` at
+        ``origin + (i, j, k) * spacing`` (voxel-aligned coordinates)."""
+        return Volume(self.values, spacing=self.spacing, origin=self.origin)
 
     def normalized(self) -> Volume:
-        """The same field with origin 0 and the longest bounding-box edge 1."""
+        """The same field with origin 0, axis-aligned, and the longest bounding-box edge 1."""
         return Volume(self.values, spacing=self.spacing / self.scale, origin=np.zeros(3))
 
     def value_range(self) -> tuple[float, float]:
@@ -145,4 +200,5 @@ class Volume(_Grid):
 
     def __repr__(self) -> str:
         sp = ", ".join(f"{s:g}" for s in self.spacing)
-        return f"Volume(shape={self.shape}, dtype={self.values.dtype}, spacing=({sp}))"
+        oriented = "" if self.direction is None else ", oriented"
+        return f"Volume(shape={self.shape}, dtype={self.values.dtype}, spacing=({sp}){oriented})"
