@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
+from . import _frame
 from . import _kernels as K
 from . import gradients as G
 from . import surface as _surface
@@ -125,6 +126,7 @@ def integrate(
         raise TypeError(f"expected an isojax.Isosurface, got {type(surf).__name__}")
     check_integrand(n, f, params)
     check_integrate_options(weights, regions)
+    f = _frame.world_fn(surf.frame, f, normals=True)  # f sees scanner points and normals
     if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
         raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
     surf, cells = _bucketed(surf)
@@ -367,6 +369,8 @@ def integrate_grad(
     if isinstance(batches, bool) or not isinstance(batches, int) or batches < 2:
         raise ValueError(f"batches must be an integer >= 2, got {batches!r}")
     check_integrand(n, f, params)
+    # the grid's orientation is an isometry: work aligned, f sees scanner coordinates
+    f, vol = _frame.world_fn(vol.frame, f, normals=True), vol.aligned()
     return _estimate_grad(key, vol, level, n, f, params, capacity, batches)
 
 

@@ -58,6 +58,7 @@ import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _frame
 from . import _kernels as K
 from . import _pipeline as pipe
 from ._gapfill import LANES, Fragments, box_darts, split, trilinear
@@ -432,9 +433,11 @@ def poisson_disk(
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
             raise ValueError(f"count must be a positive integer, got {count!r}")
-        return _count_mode(key, surf, int(count), adaptive, lam, opts, progress)
+        out = _count_mode(key, surf, int(count), adaptive, lam, opts, progress)
+        return _frame.result_to_world(_frame.of(surf), *out)
     r = check_radius(radius)
-    return _poisson(key, surf, r, adaptive, lam, opts, progress)
+    out = _poisson(key, surf, r, adaptive, lam, opts, progress)
+    return _frame.result_to_world(_frame.of(surf), *out)  # samples in scanner coordinates
 
 
 class _Run:
@@ -677,7 +680,7 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         got += pts.shape[0]
     x = np.concatenate(pts_l)[:n]
     reg = np.concatenate(reg_l)[:n]
-    tree = cKDTree(pd.points)
+    tree = cKDTree(_frame.from_world(_frame.of(surf), pd.points))  # x is in the aligned frame
     d, j = tree.query(x, k=1, workers=-1)
     if pd.field is None:
         rx = np.full(n, pd.radius * pd.scale)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _frame
 from . import _kernels as K
 from . import _pipeline as pipe
 from ._alias import alias_table
@@ -250,8 +251,11 @@ def sample_with_normals(
     progress: Callable[[int], None] | None = None,
 ):
     """Like :func:`sample`, also returning unit normals ``(n, 3)`` (gradient direction)."""
+    frame = _frame.of(surf)
+    density = _frame.world_fn(frame, density)  # user functions see scanner points
     opts = _options(density, mode, weights, regions, tiles, batch_size)
-    return _sample(key, surf, n, opts, normals=True, progress=progress)
+    pts, nrm, info = _sample(key, surf, n, opts, normals=True, progress=progress)
+    return _frame.to_world(frame, pts), _frame.rotate(frame, nrm), info
 
 
 def sample(
@@ -320,9 +324,11 @@ def sample(
     >>> pts.shape, info.accepted
     ((1000, 3), 1000)
     """
+    frame = _frame.of(surf)
+    density = _frame.world_fn(frame, density)  # user functions see scanner points
     opts = _options(density, mode, weights, regions, tiles, batch_size)
     pts, _, info = _sample(key, surf, n, opts, normals=False, progress=progress)
-    return pts, info
+    return _frame.to_world(frame, pts), info
 
 
 def _sample(key, surf, n, opts: SampleOptions, *, normals, progress=None, sharding=None):

@@ -14,6 +14,7 @@ import math
 import numba
 import numpy as np
 
+from . import _frame
 from . import _kernels as K
 from ._gapfill import CORNERS
 from ._validate import check_lam, check_radius
@@ -36,7 +37,7 @@ def radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> n
     size = K.to_numpy(surf.size)[cells].astype(np.float64)
     if callable(adaptive):
         pts = (org[:, None, :] + size[:, None, :] * CORNERS[None]).reshape(-1, 3)
-        vals = np.asarray(adaptive(pts), dtype=np.float64)
+        vals = np.asarray(adaptive(_frame.to_world(_frame.of(surf), pts)), dtype=np.float64)
         if vals.shape not in ((pts.shape[0],), (pts.shape[0], 1)):
             raise ValueError(
                 f"the radius function returned shape {vals.shape} for {pts.shape[0]} points; "
