@@ -207,12 +207,14 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
     the two triangles on the diagonal that avoids it.
 
     Samples ``a0 <= a < a1`` are processed. Returns ``(out (m, cap, 3), count (m,),
-    crossings (m, cap, 3))`` for ``m = a1 - a0``; ``count`` may exceed ``cap``
-    (then only ``cap`` facets were written).
+    crossings (m, cap, 3), segments (m, cap, 6))`` for ``m = a1 - a0``: the segments are
+    the ends of each facet's dual Voronoi edge within ``rho`` (refinement counts all of
+    its crossings); ``count`` may exceed ``cap`` (then only ``cap`` facets were written).
     """
     m = a1 - a0
     out = np.full((m, cap, 3), -1, np.int64)
     xs = np.zeros((m, cap, 3))
+    segs = np.zeros((m, cap, 6))
     count = np.zeros(m, np.int64)
     for ia in numba.prange(m):
         a = a0 + ia
@@ -315,4 +317,7 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
                 xs[ia, k, 0] = hit[0]
                 xs[ia, k, 1] = hit[1]
                 xs[ia, k, 2] = hit[2]
-    return out, count, xs
+                for m3 in range(3):
+                    segs[ia, k, m3] = seg0[m3]
+                    segs[ia, k, 3 + m3] = seg1[m3]
+    return out, count, xs, segs

@@ -42,6 +42,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from . import _kernels as K
+from . import _refine as _R
 from ._rdt import facets as _facets
 from .poisson import PoissonDisk
 from .sampling import _check_surface, ram_bytes
@@ -56,6 +57,8 @@ _TIE = 1e-10  # relative tolerance that declares four samples cocircular
 _REACH = 1.0 + 1e-6  # margin on r: the covering test leaves distances <= r (1 - 1e-9)
 _ON_SURFACE = 1e-3  # |F - c| allowed for a sample, relative to its cell's value range
 _INSIDE = ("below", "above")
+_BUDGET = 4  # refinement inserts at most this many points per sample by default ...
+_MIN_BUDGET = 100_000  # ... or this many, whichever is more
 
 
 def _sign(inside: str) -> float:
@@ -137,7 +140,12 @@ def _reach(pd: PoissonDisk) -> tuple[np.ndarray, bool]:
 
 
 def restricted_delaunay(
-    pd: PoissonDisk, surf: Isosurface, *, inside: str = "below"
+    pd: PoissonDisk,
+    surf: Isosurface,
+    *,
+    inside: str = "below",
+    refine: bool = True,
+    max_points: int | None = None,
 ) -> trimesh.Trimesh:
     """Mesh Poisson-disk samples by the restricted Delaunay triangulation.
 
@@ -195,6 +203,46 @@ def restricted_delaunay(
             f"{pts[i].tolist()}); mesh a PoissonDisk made from the same surface"
         )
     rho, uniform = _reach(pd)
+    sides = _R.open_sides(cells.keys, cells.vals, cells.dims)
+    margin = float(rho.max()) + float(cells.h.max())
+
+    def near_box(x):
+        return _R.near_open_side(x, cells.org0, cells.hi, sides, margin)
+
+    faces, xs, segs = _triangulate(pts, rho, uniform, cells, sign)
+    report = None
+    if refine:
+        limit = _check_max_points(max_points, n)
+        pts, faces, xs, report = _refine_loop(
+            pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside, limit, t0
+        )
+
+    mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
+    mesh.metadata.update(_topology(faces, pts.shape[0], pts, near_box))
+    mesh.metadata.update(
+        crossings=xs,
+        radius=float(pd.radius),
+        seconds=time.perf_counter() - t0,
+    )
+    if report is not None:
+        mesh.metadata.update(report)
+    return mesh
+
+
+def _check_max_points(max_points, n: int) -> int:
+    if max_points is None:
+        return max(_MIN_BUDGET, _BUDGET * n)
+    if isinstance(max_points, bool) or not isinstance(max_points, int | np.integer):
+        raise TypeError(f"max_points must be an integer or None, got {max_points!r}")
+    if max_points < 0:
+        raise ValueError(f"max_points must be >= 0, got {max_points}")
+    return int(max_points)
+
+
+def _triangulate(pts, rho, uniform, cells, sign):
+    """Restricted Delaunay facets of ``pts`` with per-sample reach ``rho``: faces, crossings
+    and the ends of each facet's dual Voronoi edge within reach."""
+    n = pts.shape[0]
     order = np.lexsort((np.arange(n), -rho))  # rank: reach descending, then index
     rank = np.empty(n, np.int64)
     rank[order] = np.arange(n)
@@ -206,12 +254,12 @@ def restricted_delaunay(
     nbr = rank[nbr0[gather]]
     pr, rr = pts[order], rho[order]
 
-    faces, xs = [], []
+    faces, xs, segs = [], [], []
     for a0 in range(0, n, _CHUNK):
         a1 = min(n, a0 + _CHUNK)
         cap = _CAP
         while True:
-            out, cnt, x = _facets(
+            out, cnt, x, sg = _facets(
                 pr, rr, ptr, nbr, cells.keys, cells.vals, cells.org0, cells.h, cells.dims,
                 sign, cap, _TIE, a0, a1,
             )  # fmt: skip
@@ -221,34 +269,73 @@ def restricted_delaunay(
         keep = out[:, :, 0] >= 0
         faces.append(out[keep])
         xs.append(x[keep])
+        segs.append(sg[keep])
     faces = order[np.concatenate(faces)] if faces else np.zeros((0, 3), np.int64)
     xs = np.concatenate(xs) if xs else np.zeros((0, 3))
+    segs = np.concatenate(segs) if segs else np.zeros((0, 6))
+    return faces, xs, segs
 
-    mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
-    mesh.metadata.update(_topology(faces, n, pts, cells, float(rho.max())))
-    mesh.metadata.update(
-        crossings=xs,
-        radius=float(pd.radius),
-        seconds=time.perf_counter() - t0,
+
+def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside, limit, t0):
+    """Insert surface points until the RDT has the topological ball property (``_refine``)."""
+    from .quality import marching_cubes
+
+    probes = _R.Probes(marching_cubes(surf, refine=1, inside=inside))
+    n0 = pts.shape[0]
+    cap = np.full(n0, float(rho.max()))
+    cap[:] = rho
+    tol = 1e-7 * float(cells.h.min())
+    found = None
+    inserted = np.zeros(len(_R.KINDS) + 1, np.int64)
+    rounds = 0
+    while True:
+        counts, cx, cd, ck = _R.analyse(pts, faces, xs, segs, cells, near_box, probes, _R.RATIO)
+        if found is None:
+            found = dict(counts)
+        left = sum(counts[k] for k in _R.KINDS)
+        if (left == 0 and counts["quality"] == 0) or rounds >= _R._MAX_ROUNDS:
+            break
+        take = _R.select(pts, cx, cd, tol)
+        take = take[: max(0, limit - (pts.shape[0] - n0))]
+        if take.size == 0:
+            break
+        rounds += 1
+        inserted += np.bincount(ck[take], minlength=inserted.size)
+        pts = np.concatenate([pts, cx[take]])
+        cap = np.concatenate([cap, np.full(take.size, float(rho.max()))])
+        faces, xs, segs = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
+    names = (*_R.KINDS, "quality")
+    left = {k: int(v) for k, v in counts.items()}
+    return (
+        pts,
+        faces,
+        xs,
+        dict(
+            refine=True,
+            inserted=int(pts.shape[0] - n0),
+            inserted_by_kind={k: int(inserted[i]) for i, k in enumerate(names)},
+            violations=found,
+            violations_left=left,
+            rounds=rounds,
+            certified=all(left[k] == 0 for k in _R.KINDS),
+            probe_components=probes.components,
+        ),
     )
-    return mesh
 
 
-def _topology(faces: np.ndarray, n: int, pts: np.ndarray, cells: _Cells, reach: float) -> dict:
+def _topology(faces: np.ndarray, n: int, pts: np.ndarray, near_box) -> dict:
     edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     code, mult = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
     boundary = np.stack([code[mult == 1] // n, code[mult == 1] % n], axis=1)
     mid = pts[boundary].mean(axis=1) if boundary.size else np.zeros((0, 3))
     # the surface ends on the volume's box: edges there are the surface's own boundary
-    h = cells.h
-    box_lo, box_hi = cells.org0, cells.hi
-    near = np.minimum(mid - box_lo, box_hi - mid) <= reach + h.max() if mid.size else mid
+    near = near_box(mid) if mid.size else np.zeros(0, bool)
     used = np.unique(faces)
     return dict(
         samples=int(n),
         faces=int(faces.shape[0]),
         boundary_edges=int(boundary.shape[0]),
-        box_boundary_edges=int(np.sum(np.any(near, axis=1))) if mid.size else 0,
+        box_boundary_edges=int(np.sum(near)),
         non_manifold_edges=int(np.sum(mult > 2)),
         isolated_vertices=int(n - used.size),
         euler=int(used.size - code.size + faces.shape[0]),

@@ -1,0 +1,461 @@
+"""Refinement of a restricted Delaunay mesh to the topological ball property (DESIGN §7).
+
+The restricted Delaunay triangulation (RDT) of a sample is homeomorphic to the surface
+when every Voronoi face that meets the surface meets it in a topological ball
+(Edelsbrunner and Shah). The trilinear interpolant has creases, near-pinches and blobs
+smaller than ``r``, where a uniform sample cannot have that property. This module checks
+it through what the RDT shows and inserts exact surface points where it fails (Chew's
+rule: the centre of a surface Delaunay ball, i.e. a crossing of a Voronoi edge, as in
+Cheng-Dey-Ramos-Ray, DelIso and Boissonnat-Oudot), then meshes again, until nothing fails.
+
+Violations, per kind (the keys of ``mesh.metadata["violations"]``):
+
+``voronoi_edge``
+    a facet's dual Voronoi edge crosses the surface more than once (all crossings are
+    counted exactly: the field along the edge is a cubic per voxel); the crossing
+    farthest from the facet's vertices is inserted.
+``edge``
+    an edge with other than two triangles away from the volume's box (a Voronoi facet
+    that meets the surface in other than one arc, or a missed facet); the crossing of
+    its incident facet with the largest surface Delaunay ball is inserted.
+``orientation``
+    two triangles that traverse an edge in the same direction (inconsistent winding).
+``umbrella``
+    a sample whose triangles do not form one disk around it (none, or several fans): the
+    Voronoi cell meets the surface in a non-disk or in several pieces.
+``component``
+    a Voronoi cell that reaches a second connected component of the surface (a blob,
+    or a sheet within ``r``, with no sample of its own): found with probe points, the
+    exact edge crossings of the voxels, labelled by the components of the marching-cubes
+    mesh (Lewiner's MC33 resolves the trilinear interpolant's ambiguous faces); a probe
+    of that component is inserted.
+
+``distance``
+    a piece of the surface that the mesh does not follow (a lost handle or tunnel, a
+    missed sheet): a probe whose distance to the mesh exceeds half its distance to its
+    nearest sample (on a smooth piece the mesh is within ``O(d^2 / lfs)`` of the surface);
+    that probe is inserted.
+
+``quality`` (a shape bound, not a topological violation): a facet whose surface Delaunay
+ball is larger than ``ratio`` times its shortest edge; its ball centre is inserted,
+which keeps every angle above ``asin(1 / (2 ratio))`` (Chew). Triangles of the plain
+Poisson-disk sample (ball <= r, edges >= r) never qualify, so they keep the theorem.
+
+Insertions of one round form an independent set: candidates are taken in decreasing
+ball radius ``d`` and one is skipped if it lies within ``d`` of one taken before, so
+that a new point is never nearer than its own ball radius to another sample.
+
+After insertion the sample is no longer a uniform r-sample. Every surface point stays
+within ``r`` of a sample, and a facet's crossing is at most its nearest sample's
+distance away, so the search reach ``rho`` of a sample is shrunk to follow the local
+spacing: ``min(r, 3 d_2)`` with ``d_2`` its second-nearest-sample distance (``r`` for the
+plain sample, whose spacing is ``>= r``). A facet whose ball is larger than the reach
+of all its vertices would be missed; a missed facet leaves a hole, which is an ``edge``
+violation, so a certified mesh (no violation of any kind) has none.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ._rdt import _cubic, _find, _poly
+
+KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "distance")
+_FAR = 0.5  # a probe farther than this times its nearest-sample distance from the mesh
+RATIO = 1.0 / (2.0 * np.sin(np.radians(28.0)))  # ball / shortest edge: angles >= 28 deg
+_REACH_FACTOR = 3.0  # rho = min(r, 3 d_2)
+_MAX_ROUNDS = 60
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+@numba.njit(cache=True, nogil=True)
+def _knots(p0, p1, p2, p3, knots):
+    """``{0, critical points in (0, 1), 1}`` of the cubic, sorted; returns their count."""
+    knots[0] = 0.0
+    m = 1
+    a, b, c = 3.0 * p3, 2.0 * p2, p1
+    if a != 0.0:
+        disc = b * b - 4.0 * a * c
+        if disc > 0.0:
+            sq = np.sqrt(disc)
+            q = -0.5 * (b + sq) if b >= 0.0 else -0.5 * (b - sq)
+            r1 = q / a
+            r2 = c / q if q != 0.0 else r1
+            if r1 > r2:
+                r1, r2 = r2, r1
+            if 0.0 < r1 < 1.0:
+                knots[m] = r1
+                m += 1
+            if 0.0 < r2 < 1.0 and r2 != r1:
+                knots[m] = r2
+                m += 1
+    elif b != 0.0:
+        r1 = -c / b
+        if 0.0 < r1 < 1.0:
+            knots[m] = r1
+            m += 1
+    knots[m] = 1.0
+    return m + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _all_crossings(p0, p1, pa, keys, corners, org0, h, dims, far):
+    """Number of crossings of the surface along ``p0 -> p1``; the farthest from ``pa`` in ``far``.
+
+    The same voxel walk as :func:`isojax._rdt._crossing`; in each boundary cell the field
+    is a cubic, monotone between its critical points, so its roots are the sign changes
+    between consecutive knots. ``far[:3]`` is the crossing farthest from ``pa`` and
+    ``far[3]`` that distance (-1 without a crossing).
+    """
+    g0 = np.empty(3)
+    d = np.empty(3)
+    cell = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    tmax = np.empty(3)
+    tdel = np.empty(3)
+    knots = np.empty(4)
+    far[3] = -1.0
+    for k in range(3):
+        g0[k] = (p0[k] - org0[k]) / h[k]
+        d[k] = (p1[k] - org0[k]) / h[k] - g0[k]
+        cell[k] = np.int64(np.floor(g0[k]))
+        if d[k] > 0.0:
+            step[k] = 1
+            tmax[k] = (cell[k] + 1 - g0[k]) / d[k]
+            tdel[k] = 1.0 / d[k]
+        elif d[k] < 0.0:
+            step[k] = -1
+            tmax[k] = (cell[k] - g0[k]) / d[k]
+            tdel[k] = -1.0 / d[k]
+        else:
+            step[k] = 0
+            tmax[k] = np.inf
+            tdel[k] = np.inf
+    count = 0
+    s = 0.0
+    for _ in range(1 << 20):
+        k = 0
+        if tmax[1] < tmax[k]:
+            k = 1
+        if tmax[2] < tmax[k]:
+            k = 2
+        s1 = min(tmax[k], 1.0)
+        if s1 > s:
+            i, j, l = cell[0], cell[1], cell[2]
+            if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= l < dims[2]:
+                row = _find(keys, i + dims[0] * (j + dims[1] * l))
+                if row >= 0:
+                    f = corners[row]
+                    ds = s1 - s
+                    q0, q1, q2, q3 = _cubic(
+                        f,
+                        g0[0] + s * d[0] - i,
+                        g0[1] + s * d[1] - j,
+                        g0[2] + s * d[2] - l,
+                        d[0] * ds,
+                        d[1] * ds,
+                        d[2] * ds,
+                    )
+                    m = _knots(q0, q1, q2, q3, knots)
+                    lo = knots[0]
+                    flo = _poly(q0, q1, q2, q3, lo)
+                    for kk in range(1, m):
+                        hi = knots[kk]
+                        fhi = _poly(q0, q1, q2, q3, hi)
+                        if (flo < 0.0) != (fhi < 0.0):
+                            a_, b_, fa = lo, hi, flo
+                            for _it in range(60):
+                                mid = 0.5 * (a_ + b_)
+                                fm = _poly(q0, q1, q2, q3, mid)
+                                if mid == a_ or mid == b_:
+                                    break
+                                if (fm < 0.0) == (fa < 0.0):
+                                    a_, fa = mid, fm
+                                else:
+                                    b_ = mid
+                            t = s + 0.5 * (a_ + b_) * ds
+                            count += 1
+                            dist = 0.0
+                            for mm in range(3):
+                                x = p0[mm] + t * (p1[mm] - p0[mm])
+                                dist += (x - pa[mm]) ** 2
+                            dist = np.sqrt(dist)
+                            if dist > far[3]:
+                                far[3] = dist
+                                for mm in range(3):
+                                    far[mm] = p0[mm] + t * (p1[mm] - p0[mm])
+                        lo, flo = hi, fhi
+            s = s1
+        if s1 >= 1.0:
+            break
+        cell[k] += step[k]
+        tmax[k] += tdel[k]
+    return count
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def voronoi_edge_crossings(faces, segs, pts, keys, corners, org0, h, dims):
+    """Per facet: crossings of its dual Voronoi edge, the farthest one and its distance."""
+    nf = faces.shape[0]
+    count = np.zeros(nf, np.int64)
+    far = np.zeros((nf, 4))
+    for f in numba.prange(nf):
+        out = np.empty(4)
+        count[f] = _all_crossings(
+            segs[f, :3], segs[f, 3:], pts[faces[f, 0]], keys, corners, org0, h, dims, out
+        )
+        far[f] = out
+    return count, far
+
+
+# ----------------------------------------------------------------------------- analysis
+
+
+class Probes:
+    """Exact surface points (the voxels' edge crossings) labelled by surface component."""
+
+    def __init__(self, mesh):
+        v = np.asarray(mesh.vertices, np.float64)
+        f = np.asarray(mesh.faces, np.int64)
+        e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        g = coo_matrix((np.ones(e.shape[0]), (e[:, 0], e[:, 1])), shape=(v.shape[0],) * 2)
+        _, lab = connected_components(g, directed=False)
+        used = np.zeros(v.shape[0], bool)
+        used[f.ravel()] = True
+        self.points = v[used]
+        _, self.label = np.unique(lab[used], return_inverse=True)
+        self.components = int(self.label.max(initial=-1) + 1)
+        self.tree = cKDTree(self.points)
+
+
+def reach(pts: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Search reach following the local spacing: ``min(rho, 3 d_2)`` (see the module notes)."""
+    if pts.shape[0] < 3:
+        return rho.copy()
+    d, _ = cKDTree(pts).query(pts, k=3)
+    return np.minimum(rho, _REACH_FACTOR * d[:, 2])
+
+
+def _edges(faces: np.ndarray, n: int):
+    directed = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    und = np.sort(directed, axis=1)
+    code, inv, mult = np.unique(und[:, 0] * n + und[:, 1], return_inverse=True, return_counts=True)
+    dcode, dmult = np.unique(directed[:, 0] * n + directed[:, 1], return_counts=True)
+    return code, inv.reshape(-1), mult, dcode[dmult > 1]
+
+
+def _link_components(faces: np.ndarray, n: int) -> np.ndarray:
+    """Number of fans (connected pieces of the link) around each vertex (0 if unused)."""
+    if faces.shape[0] == 0:
+        return np.zeros(n, np.int64)
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    # link nodes are (vertex, neighbour) pairs; each face joins two of them per vertex
+    p = np.concatenate([a, b, c])
+    u = np.concatenate([b, c, a])
+    w = np.concatenate([c, a, b])
+    code, inv = np.unique(np.concatenate([p * n + u, p * n + w]), return_inverse=True)
+    k = p.size
+    g = coo_matrix((np.ones(k), (inv[:k], inv[k:])), shape=(code.size, code.size))
+    _, lab = connected_components(g, directed=False)
+    owner = code // n
+    pairs = np.unique(owner * code.size + lab)
+    return np.bincount(pairs // code.size, minlength=n)
+
+
+def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
+    """Violations per kind of one RDT, and candidate points ``(x, d, kind)`` to insert.
+
+    ``near_box(x)`` says which points lie where the surface is cut by the volume's box
+    (edges there may bound the mesh, fans there may be open).
+    """
+    n = pts.shape[0]
+    cand_x, cand_d, cand_k = [], [], []
+    counts = dict.fromkeys(KINDS, 0)
+    nf = faces.shape[0]
+    dface = np.linalg.norm(xs - pts[faces[:, 0]], axis=1) if nf else np.zeros(0)
+
+    # Voronoi edges that cross the surface more than once
+    if nf:
+        cnt, far = voronoi_edge_crossings(
+            faces, segs, pts, cells.keys, cells.vals, cells.org0, cells.h, cells.dims
+        )
+        multi = cnt > 1
+        counts["voronoi_edge"] = int(multi.sum())
+        cand_x.append(far[multi, :3])
+        cand_d.append(far[multi, 3])
+        cand_k.append(np.full(int(multi.sum()), 0))
+    # edges with other than two triangles, and inconsistent winding
+    bad_vertex = np.zeros(n, bool)
+    if nf:
+        code, inv, mult, twice = _edges(faces, n)
+        mid = 0.5 * (pts[code // n] + pts[code % n])
+        bad = (mult != 2) & ~near_box(mid)
+        counts["edge"] = int(bad.sum())
+        counts["orientation"] = int(twice.size)
+        if twice.size:
+            tw = np.unique(np.sort(np.stack([twice // n, twice % n], 1), axis=1), axis=0)
+            bad[np.searchsorted(code, tw[:, 0] * n + tw[:, 1])] = True
+        face_of = np.repeat(np.arange(nf), 3)
+        hit = bad[inv]
+        if hit.any():
+            # per bad edge, its incident facet with the largest surface Delaunay ball
+            e, fi = inv[hit], face_of[hit]
+            order = np.lexsort((-dface[fi], e))
+            first = np.r_[True, e[order][1:] != e[order][:-1]]
+            best = fi[order][first]
+            cand_x.append(xs[best])
+            cand_d.append(dface[best])
+            cand_k.append(np.full(best.size, 1))
+            bad_vertex[code[bad] // n] = True
+            bad_vertex[code[bad] % n] = True
+    # umbrellas: one fan per sample (samples near the box may have an open fan)
+    fans = _link_components(faces, n)
+    inner = ~near_box(pts)
+    bad_umb = inner & (fans != 1)
+    counts["umbrella"] = int(bad_umb.sum())
+    if nf and bad_umb.any():
+        fv = faces.ravel()
+        fi = np.repeat(np.arange(nf), 3)
+        sel = bad_umb[fv] & ~bad_vertex[fv]  # vertices of bad edges have candidates already
+        if sel.any():
+            v, f = fv[sel], fi[sel]
+            order = np.lexsort((-dface[f], v))
+            first = np.r_[True, v[order][1:] != v[order][:-1]]
+            best = f[order][first]
+            cand_x.append(xs[best])
+            cand_d.append(dface[best])
+            cand_k.append(np.full(best.size, 3))
+    # Voronoi cells that reach another component of the surface (and empty umbrellas)
+    if probes is not None and probes.points.shape[0]:
+        dist, owner = cKDTree(pts).query(probes.points)
+        _, nearest_probe = probes.tree.query(pts)
+        own_label = probes.label[nearest_probe]
+        foreign = probes.label != own_label[owner]
+        empty = fans == 0
+        isolated = empty[owner] & inner[owner]
+        counts["component"] = int(np.unique(owner[foreign]).size)
+        for mask, kind in ((foreign, 4), (isolated & ~foreign, 3)):
+            if not mask.any():
+                continue
+            # per (owner, component): the probe farthest from its owner
+            key = owner[mask].astype(np.int64) * (probes.components + 1) + probes.label[mask]
+            idx = np.flatnonzero(mask)
+            order = np.lexsort((-dist[idx], key))
+            first = np.r_[True, key[order][1:] != key[order][:-1]]
+            best = idx[order][first]
+            cand_x.append(probes.points[best])
+            cand_d.append(dist[best])
+            cand_k.append(np.full(best.size, kind))
+    # pieces of the surface far from the mesh (relative to the local spacing)
+    if probes is not None and probes.points.shape[0] and nf:
+        from .quality import _TriangleGrid
+
+        gap = _TriangleGrid(pts, faces).distance(probes.points)
+        lost = (gap > _FAR * dist) & (dist > 0.0)
+        counts["distance"] = int(lost.sum())
+        cand_x.append(probes.points[lost])
+        cand_d.append(dist[lost])
+        cand_k.append(np.full(int(lost.sum()), 5))
+    # shape: surface Delaunay ball against the shortest edge
+    if nf and ratio is not None:
+        e = np.stack(
+            [
+                np.linalg.norm(pts[faces[:, i]] - pts[faces[:, (i + 1) % 3]], axis=1)
+                for i in (0, 1, 2)
+            ]
+        ).min(axis=0)
+        poor = dface > ratio * e
+        counts["quality"] = int(poor.sum())
+        cand_x.append(xs[poor])
+        cand_d.append(dface[poor])
+        cand_k.append(np.full(int(poor.sum()), 6))
+    if cand_x:
+        cx, cd, ck = np.concatenate(cand_x), np.concatenate(cand_d), np.concatenate(cand_k)
+    else:
+        cx, cd, ck = np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64)
+    return counts, cx, cd, ck
+
+
+def select(pts: np.ndarray, cx: np.ndarray, cd: np.ndarray, tol: float) -> np.ndarray:
+    """Indices of an independent set of candidates (decreasing ball radius ``d``).
+
+    A candidate is dropped when it lies within ``tol`` of a sample (it would duplicate
+    one), or within ``d`` of a candidate taken before it.
+    """
+    if cx.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    dist, _ = cKDTree(pts).query(cx)
+    ok = dist > tol
+    idx = np.flatnonzero(ok)
+    idx = idx[np.argsort(-cd[idx], kind="stable")]
+    cx, cd = cx[idx], cd[idx]
+    pairs = cKDTree(cx).query_pairs(float(cd.max()) if cd.size else 0.0, output_type="ndarray")
+    if pairs.size:
+        dd = np.linalg.norm(cx[pairs[:, 0]] - cx[pairs[:, 1]], axis=1)
+        i, j = pairs.min(axis=1), pairs.max(axis=1)  # i is taken first (larger ball)
+        close = dd < cd[j]
+        return idx[_greedy(cx.shape[0], i[close], j[close])]
+    return idx
+
+
+@numba.njit(cache=True)
+def _greedy_kernel(n, ptr, later):
+    take = np.ones(n, np.bool_)
+    for i in range(n):
+        if take[i]:
+            for k in range(ptr[i], ptr[i + 1]):
+                take[later[k]] = False
+    return take
+
+
+def _greedy(n: int, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sequential acceptance in index order: ``hi`` is dropped if ``lo`` was taken."""
+    order = np.argsort(lo, kind="stable")
+    ptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(lo, minlength=n), out=ptr[1:])
+    return np.flatnonzero(_greedy_kernel(n, ptr, hi[order].astype(np.int64)))
+
+
+_SIDES = (
+    (0, 0, (0, 2, 4, 6)),
+    (0, 1, (1, 3, 5, 7)),
+    (1, 0, (0, 1, 4, 5)),
+    (1, 1, (2, 3, 6, 7)),
+    (2, 0, (0, 1, 2, 3)),
+    (2, 1, (4, 5, 6, 7)),
+)
+
+
+def open_sides(keys: np.ndarray, vals: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """(3, 2) bool: where the surface is cut by the box of its cells (low, high per axis).
+
+    The outermost boundary cells hold the surface's extreme points; the surface goes on
+    beyond a side of their box iff some outer face there has a sign change (its cell
+    beyond would be a boundary cell too, so it is outside the volume).
+    """
+    ijk = np.stack(
+        [keys % dims[0], (keys // dims[0]) % dims[1], keys // (dims[0] * dims[1])], axis=1
+    )
+    out = np.zeros((3, 2), bool)
+    for axis, hi, corners in _SIDES:
+        layer = ijk[:, axis] == (dims[axis] - 1 if hi else 0)
+        f = vals[layer][:, list(corners)]
+        out[axis, hi] = bool(np.any((f.min(axis=1) <= 0.0) & (f.max(axis=1) >= 0.0)))
+    return out
+
+
+def near_open_side(x: np.ndarray, lo, hi, sides: np.ndarray, margin: float) -> np.ndarray:
+    """Points within ``margin`` of a side of the box where the surface is cut."""
+    near = np.zeros(x.shape[0], bool)
+    for axis in range(3):
+        if sides[axis, 0]:
+            near |= x[:, axis] - lo[axis] <= margin
+        if sides[axis, 1]:
+            near |= hi[axis] - x[:, axis] <= margin
+    return near
