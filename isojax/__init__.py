@@ -6,6 +6,7 @@ from .delaunay import close_surface, inside_of, restricted_delaunay
 from .gradients import Gradient, integrate_grad
 from .integrate import Estimate, integrate
 from .io import load, load_raw
+from .islands import RemovedParts, remove_small_parts
 from .poisson import (
     Coverage,
     PoissonDisk,
@@ -33,6 +34,7 @@ __all__ = [
     "PoissonDisk",
     "PoissonDiskInfo",
     "RegionTable",
+    "RemovedParts",
     "SampleInfo",
     "Volume",
     "coverage",
@@ -51,6 +53,7 @@ __all__ = [
     "point_mesh_distance",
     "poisson_disk",
     "region_table",
+    "remove_small_parts",
     "restricted_delaunay",
     "sample",
     "sample_with_normals",

@@ -66,9 +66,10 @@ from ._rdt import _cubic, _find, _poly
 
 KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "distance")
 _FAR = 0.5  # a probe farther than this times its nearest-sample distance from the mesh
-RATIO = 1.0 / (2.0 * np.sin(np.radians(28.0)))  # ball / shortest edge: angles >= 28 deg
+RATIO = 1.0 / (2.0 * np.sin(np.radians(26.0)))  # ball / shortest edge: angles >= 26 deg
 _REACH_FACTOR = 3.0  # rho = min(r, 3 d_2)
-_MAX_ROUNDS = 60
+_MAX_ROUNDS = 40
+_MIN_SCALE = 1.0 / 32.0  # no point is inserted with a ball smaller than this times r
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -382,16 +383,20 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
     return counts, cx, cd, ck
 
 
-def select(pts: np.ndarray, cx: np.ndarray, cd: np.ndarray, tol: float) -> np.ndarray:
+def select(pts, cx, cd, tol: float, banned=None, smallest: float = 0.0) -> np.ndarray:
     """Indices of an independent set of candidates (decreasing ball radius ``d``).
 
     A candidate is dropped when it lies within ``tol`` of a sample (it would duplicate
-    one), or within ``d`` of a candidate taken before it.
+    one) or of a ``banned`` point, when its ball is smaller than ``smallest`` (near a
+    singular point of the surface Chew's rule would insert without end), or within ``d``
+    of a candidate taken before it.
     """
     if cx.shape[0] == 0:
         return np.zeros(0, np.int64)
     dist, _ = cKDTree(pts).query(cx)
-    ok = dist > tol
+    ok = (dist > tol) & (cd >= smallest)
+    if banned is not None and banned.shape[0]:
+        ok &= cKDTree(banned).query(cx)[0] > tol
     idx = np.flatnonzero(ok)
     idx = idx[np.argsort(-cd[idx], kind="stable")]
     cx, cd = cx[idx], cd[idx]

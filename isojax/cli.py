@@ -11,6 +11,7 @@
     isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
                   [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
     isojax mesh   VOLUME [--level C] -r R [--adaptive [--lam L] [--grade G]] [--close]
+                  [--min-size N] [--no-refine]
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
                   -o OUT.(ply|obj|stl|off) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json]
@@ -208,6 +209,20 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="pad the volume with one voxel of 'outside' so a surface cut by the volume's "
         "box closes there (otherwise the mesh has boundary edges along the box)",
+    )
+    pm.add_argument(
+        "--min-size",
+        type=int,
+        default=0,
+        metavar="N",
+        help="first remove islands and cavities of fewer than N voxels (isojax."
+        "remove_small_parts); the mesh is then exact for the cleaned volume (default 0: none)",
+    )
+    pm.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="the paper's plain restricted Delaunay mesh, without refinement to the "
+        "topological ball property (may have holes and non-manifold edges)",
     )
     pm.add_argument(
         "--inside",
@@ -540,8 +555,17 @@ def _cmd_mesh(args) -> int:
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
+    if args.min_size < 0:
+        raise CLIError(f"--min-size must be >= 0 voxels, got {args.min_size}")
+    if args.min_size > 1:
+        vol, removed = isojax.remove_small_parts(vol, level, args.min_size, inside=inside)
+        print(
+            f"removed {removed.islands} islands and {removed.cavities} cavities of fewer than "
+            f"{args.min_size} voxels ({removed.voxels} voxels)"
+        )
     if args.close:
         vol = isojax.close_surface(vol, level, inside=inside)
+    if args.close or args.min_size > 1:
         surf = isojax.isosurface(vol, level)
     adaptive = None
     if args.adaptive:
@@ -561,7 +585,7 @@ def _cmd_mesh(args) -> int:
             progress.close()
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
-    mesh = isojax.restricted_delaunay(pd, surf, inside=inside)
+    mesh = isojax.restricted_delaunay(pd, surf, inside=inside, refine=not args.no_refine)
     mesh.export(args.output, file_type=fmt[1:])
     md = mesh.metadata
     tq = isojax.triangle_quality(mesh.vertices, mesh.faces)
@@ -576,6 +600,13 @@ def _cmd_mesh(args) -> int:
         f"{md['boundary_edges']} ({md['box_boundary_edges']} on the volume's box), "
         f"non-manifold edges {md['non_manifold_edges']}"
     )
+    if md.get("refine"):
+        left = {k: v for k, v in md["violations_left"].items() if v}
+        print(
+            f"refinement: {md['inserted']} points inserted in {md['rounds']} rounds; "
+            + ("certified (no violation of the topological ball property left)"
+               if md["certified"] else f"NOT certified, violations left: {left}")
+        )  # fmt: skip
     print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
     if md["box_boundary_edges"] and not args.close:
         print("the surface is cut by the volume's box; --close closes it there")

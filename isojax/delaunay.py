@@ -161,6 +161,12 @@ def restricted_delaunay(
         Which side is inside: ``"below"`` (``F < level``, signed distances) or
         ``"above"`` (``F > level``, e.g. bone in CT). Faces are oriented with
         outward normals. :func:`inside_of` guesses it from a volume's border.
+    refine : bool
+        Insert exact surface points where the topological ball property fails
+        (:mod:`isojax._refine`), until no violation is left or the budget is spent;
+        ``False`` gives the paper's plain construction (and its angle theorem).
+    max_points : int, optional
+        At most this many points are inserted (default ``max(100000, 4 n)``).
 
     Returns
     -------
@@ -171,7 +177,11 @@ def restricted_delaunay(
         the surface leaves the volume's box: not defects), ``non_manifold_edges``,
         ``isolated_vertices``, ``euler`` (V - E + F over used vertices),
         ``crossings`` ((F, 3) where each face's Voronoi edge meets the surface),
-        ``radius`` (normalised) and ``seconds``.
+        ``radius`` (normalised) and ``seconds``. With ``refine``: ``inserted`` (points
+        appended after ``pd.points``), ``violations`` (per kind, in the plain mesh),
+        ``violations_left`` (in the returned mesh, the round with the fewest),
+        ``inserted_by_kind`` (over all rounds), ``rounds``, ``removed`` and ``certified``
+        (no violation left). Refinement does not yet certify every input.
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
@@ -288,23 +298,36 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
     found = None
     inserted = np.zeros(len(_R.KINDS) + 1, np.int64)
     rounds = 0
+    banned = np.zeros((0, 3))
+    best = None  # the round with the fewest violations: refinement never returns a worse mesh
     while True:
         counts, cx, cd, ck = _R.analyse(pts, faces, xs, segs, cells, near_box, probes, _R.RATIO)
         if found is None:
             found = dict(counts)
         left = sum(counts[k] for k in _R.KINDS)
+        if best is None or left < best[0]:
+            best = (left, counts, pts, faces, xs)
         if (left == 0 and counts["quality"] == 0) or rounds >= _R._MAX_ROUNDS:
             break
-        take = _R.select(pts, cx, cd, tol)
+        # an inserted point left in no triangle is taken out again, for good
+        used = np.zeros(pts.shape[0], bool)
+        used[faces.ravel()] = True
+        drop = np.flatnonzero(~used[n0:]) + n0
+        if drop.size:
+            banned = np.concatenate([banned, pts[drop]])
+        take = _R.select(pts, cx, cd, tol, banned, _R._MIN_SCALE * float(rho.min()))
         take = take[: max(0, limit - (pts.shape[0] - n0))]
-        if take.size == 0:
+        if take.size == 0 and drop.size == 0:
             break
         rounds += 1
         inserted += np.bincount(ck[take], minlength=inserted.size)
-        pts = np.concatenate([pts, cx[take]])
-        cap = np.concatenate([cap, np.full(take.size, float(rho.max()))])
+        keep = np.ones(pts.shape[0], bool)
+        keep[drop] = False
+        pts = np.concatenate([pts[keep], cx[take]])
+        cap = np.concatenate([cap[keep], np.full(take.size, float(rho.max()))])
         faces, xs, segs = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
     names = (*_R.KINDS, "quality")
+    _, counts, pts, faces, xs = best
     left = {k: int(v) for k, v in counts.items()}
     return (
         pts,
@@ -318,6 +341,7 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
             violations_left=left,
             rounds=rounds,
             certified=all(left[k] == 0 for k in _R.KINDS),
+            removed=int(banned.shape[0]),
             probe_components=probes.components,
         ),
     )

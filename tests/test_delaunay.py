@@ -79,7 +79,7 @@ def test_sphere_guarantees_and_orientation(key):
 )
 def test_closed_surfaces_euler(key, vol, r, euler):
     pd, surf = _mps(key, vol, r)
-    mesh = restricted_delaunay(pd, surf)
+    mesh = restricted_delaunay(pd, surf, refine=False)  # the paper's theorem: plain RDT
     _check_guarantees(mesh, pd)
     _closed_manifold(mesh, euler)
     # valence 5-7 for nearly every vertex
@@ -161,7 +161,7 @@ def _plane_volume(n=12):
 def test_plane_patch_is_a_disk(key):
     """Exactly coplanar samples (qhull's QH6154 case) mesh into a disk."""
     pd, surf = _mps(key, _plane_volume(), 0.05)
-    mesh = restricted_delaunay(pd, surf)
+    mesh = restricted_delaunay(pd, surf, refine=False)
     _check_guarantees(mesh, pd)
     md = mesh.metadata
     assert md["euler"] == 1 and md["non_manifold_edges"] == 0

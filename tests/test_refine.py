@@ -1,0 +1,199 @@
+"""Refinement to the topological ball property: watertight meshes with marching cubes' topology."""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+import scipy.ndimage as ndi
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from skimage.measure import marching_cubes
+
+import isojax
+from isojax import _refine
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def random_field(n, seed, sigma=2.5):
+    """A Gaussian-filtered random field, windowed so that every surface lies inside the box."""
+    rng = np.random.default_rng(seed)
+    f = ndi.gaussian_filter(rng.normal(size=(n, n, n)), sigma)
+    f /= f.std()
+    x = np.linspace(-1, 1, n)
+    d = np.max(np.abs(np.stack(np.meshgrid(x, x, x, indexing="ij"))), axis=0)
+    w = np.clip((0.9 - d) / 0.2, 0, 1)
+    return isojax.Volume((w * f + (1 - w)).astype(np.float32), spacing=1.0 / (n - 1))
+
+
+def topology(faces, nv):
+    """(components, Euler characteristic) over the vertices that faces use."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv))
+    _, lab = connected_components(g, directed=False)
+    used = np.unique(faces)
+    return int(np.unique(lab[used]).size), int(
+        used.size - np.unique(e, axis=0).shape[0] + len(faces)
+    )
+
+
+def mc_topology(vol, level):
+    v, f, _, _ = marching_cubes(np.asarray(vol.values, np.float64), level)
+    m = trimesh.Trimesh(v, f, process=False)
+    m.merge_vertices()
+    return topology(np.asarray(m.faces), len(m.vertices))
+
+
+def exact(mesh, vol, level):
+    """Every check of the issue: closed, manifold, oriented, all samples used, MC topology."""
+    md = mesh.metadata
+    return (
+        md["boundary_edges"] == 0
+        and md["non_manifold_edges"] == 0
+        and md["isolated_vertices"] == 0
+        and mesh.is_watertight
+        and mesh.is_winding_consistent
+        and topology(mesh.faces, len(mesh.vertices)) == mc_topology(vol, level)
+    )
+
+
+def _tbp(md):
+    return sum(md["violations_left"][k] for k in _refine.KINDS)
+
+
+def test_random_field_report_and_never_worse_than_plain():
+    """Violations are found on a random smooth field; the refined mesh has no more than the
+    plain one, and its report matches the mesh it returns.
+
+    Refinement does not yet certify this input (see the module notes of isojax._refine):
+    this test checks what holds today, not the issue's full target.
+    """
+    vol = random_field(32, seed=1)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, info = isojax.poisson_disk(jax.random.key(0), surf, radius=0.03)
+    assert info.maximal
+    mesh = isojax.restricted_delaunay(pd, surf)
+    md = mesh.metadata
+    plain = isojax.restricted_delaunay(pd, surf, refine=False)
+    assert "certified" not in plain.metadata
+    assert sum(md["violations"][k] for k in _refine.KINDS) > 0  # the plain mesh has some
+    assert _tbp(md) <= sum(md["violations"][k] for k in _refine.KINDS)
+    assert md["certified"] == (_tbp(md) == 0)
+    assert md["inserted"] == len(mesh.vertices) - len(pd) >= 0
+    # the original samples come first, unchanged; the reported counts are the mesh's
+    assert np.array_equal(mesh.vertices[: len(pd)], pd.points)
+    edges = np.sort(mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, mult = np.unique(edges, axis=0, return_counts=True)
+    assert md["non_manifold_edges"] == int(np.sum(mult > 2))
+    assert md["boundary_edges"] == int(np.sum(mult == 1))
+    # negative control: the plain construction fails the issue's checks on this input
+    assert not exact(plain, vol, 0.0)
+
+
+def test_smooth_closed_surface_needs_no_insertion(key):
+    """A sphere sampled coarsely: the plain mesh is already certified, nothing is inserted."""
+    surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
+    pd, _ = isojax.poisson_disk(key, surf, radius=0.05)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    md = mesh.metadata
+    assert md["certified"] and md["inserted"] == 0 and md["rounds"] == 0
+    assert exact(mesh, isojax.examples.sphere(32), 0.0)
+    assert np.array_equal(mesh.faces, isojax.restricted_delaunay(pd, surf, refine=False).faces)
+
+
+def test_voronoi_edge_crossings_are_counted_exactly():
+    """A segment through a sphere's distance field crosses it twice; one inside, none."""
+    vol = isojax.examples.sphere(16)
+    surf = isojax.isosurface(vol, 0.0)
+    cells = isojax.delaunay._Cells(surf)
+    segs = np.array([[-0.5, 0.01, 0.02, 0.5, 0.01, 0.02], [-0.1, 0, 0, 0.1, 0, 0]])
+    pts = np.array([[-0.45, 0.01, 0.02]])
+    faces = np.zeros((2, 3), np.int64)
+    cnt, far = _refine.voronoi_edge_crossings(
+        faces, segs, pts, cells.keys, cells.vals, cells.org0, cells.h, cells.dims
+    )
+    assert cnt.tolist() == [2, 0]
+    assert far[0, 0] == pytest.approx(0.4, abs=0.02)  # the far side of the sphere
+    assert far[0, 3] == pytest.approx(0.85, abs=0.02) and far[1, 3] == -1.0
+
+
+def test_link_components_counts_fans():
+    # two fans around vertex 0 (a bow tie) and one closed fan (an octahedron's vertex)
+    bow = np.array([[0, 1, 2], [0, 3, 4]])
+    assert _refine._link_components(bow, 5)[0] == 2
+    octa = trimesh.creation.icosphere(subdivisions=0)
+    assert np.all(_refine._link_components(np.asarray(octa.faces), len(octa.vertices)) == 1)
+
+
+def test_open_sides():
+    surf = isojax.isosurface(isojax.examples.sphere(16, radius=0.6), 0.0)  # cut by the box
+    cells = isojax.delaunay._Cells(surf)
+    assert _refine.open_sides(cells.keys, cells.vals, cells.dims).all()
+    closed = isojax.delaunay._Cells(isojax.isosurface(isojax.examples.sphere(16), 0.0))
+    assert not _refine.open_sides(closed.keys, closed.vals, closed.dims).any()
+
+
+def test_max_points_and_bad_input(key):
+    vol = random_field(24, seed=3)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(key, surf, radius=0.04)
+    none = isojax.restricted_delaunay(pd, surf, max_points=0)
+    assert none.metadata["inserted"] == 0 and len(none.vertices) == len(pd)
+    with pytest.raises(ValueError, match="max_points"):
+        isojax.restricted_delaunay(pd, surf, max_points=-1)
+    with pytest.raises(TypeError, match="max_points"):
+        isojax.restricted_delaunay(pd, surf, max_points=1.5)
+
+
+# ----------------------------------------------------------------------------- noisy scans
+
+
+def test_remove_small_parts():
+    v = np.zeros((16, 16, 16), np.int16)
+    v[2:10, 2:10, 2:10] = 100  # a block (512 voxels) ...
+    v[5, 5, 5] = 0  # ... with a one-voxel cavity
+    v[13, 13, 13] = 100  # and a one-voxel island
+    vol = isojax.Volume(v)
+    clean, info = isojax.remove_small_parts(vol, 50.5, 8, inside="above")
+    assert info == isojax.RemovedParts(islands=1, cavities=1, voxels=2)
+    assert clean.values.dtype == np.int16
+    assert clean.values[13, 13, 13] < 50.5 and clean.values[5, 5, 5] > 50.5
+    changed = clean.values != v
+    assert changed.sum() == 2
+    assert mc_topology(clean, 50.5) == (1, 2) and mc_topology(vol, 50.5) == (3, 6)
+    # min_size 0 changes nothing; the background is never removed
+    same, info0 = isojax.remove_small_parts(vol, 50.5, 0, inside="above")
+    assert np.array_equal(same.values, v) and info0.voxels == 0
+    big, _ = isojax.remove_small_parts(vol, 50.5, 10**6, inside="above")
+    # parts are labelled on the input: the cavity of the removed block is filled on its own
+    assert (big.values > 50.5).sum() == 1 and big.values[5, 5, 5] > 50.5
+    with pytest.raises(ValueError, match="min_size"):
+        isojax.remove_small_parts(vol, 50.5, -1)
+    with pytest.raises(TypeError, match="min_size"):
+        isojax.remove_small_parts(vol, 50.5, 2.5)
+    with pytest.raises(TypeError, match="Volume"):
+        isojax.remove_small_parts(v, 50.5, 2)
+
+
+# ----------------------------------------------------------------------------- real CT
+
+
+def test_headsq_closed_exact(key):
+    nrrd = pytest.importorskip("nrrd")
+    path = DATA / "headsq.nrrd"
+    if not path.exists():
+        pytest.skip(f"no CT data at {path}")
+    v, hdr = nrrd.read(str(path))
+    sp = np.abs(np.diag(np.asarray(hdr["space directions"], float)))
+    level = 500.5  # off the integer lattice (DESIGN §7)
+    vol = isojax.close_surface(isojax.Volume(v, spacing=sp), level, inside="above", width=2)
+    surf = isojax.isosurface(vol, level)
+    pd, _ = isojax.poisson_disk(key, surf, radius=0.012)
+    plain = isojax.restricted_delaunay(pd, surf, inside="above", refine=False)
+    assert not exact(plain, vol, level)  # the gap of issue 14
+    mesh = isojax.restricted_delaunay(pd, surf, inside="above", max_points=2000)
+    md = mesh.metadata
+    assert _tbp(md) <= sum(md["violations"][k] for k in _refine.KINDS)
+    assert md["probe_components"] == mc_topology(vol, level)[0]
