@@ -30,6 +30,8 @@ _LAZY = {
     "point_mesh_distance": ("quality", "point_mesh_distance"),
     "triangle_quality": ("quality", "triangle_quality"),
     "mesh_sdf": ("sdf", "mesh_sdf"),
+    "RemovedParts": ("islands", "RemovedParts"),
+    "remove_small_parts": ("islands", "remove_small_parts"),
     "curvature_radius": ("sizing", "curvature_radius"),
 }
 
@@ -63,6 +65,7 @@ __all__ = [
     "PoissonDisk",
     "PoissonDiskInfo",
     "RegionTable",
+    "RemovedParts",
     "SampleInfo",
     "Volume",
     "enable_compilation_cache",
@@ -82,6 +85,7 @@ __all__ = [
     "point_mesh_distance",
     "poisson_disk",
     "region_table",
+    "remove_small_parts",
     "restricted_delaunay",
     "sample",
     "sample_with_normals",
