@@ -20,15 +20,15 @@ def main():
     shown = pd.points * np.array([1.0, 1.0, -1.0])  # the scan's z points down
     fig = plot.samples(
         shown,
-        shown[:, 2],
+        shown[:, 2] - shown[:, 2].min(),
         size=0.6,
         cmap="copper",
-        title=f"{len(pd):,} Poisson-disk samples, r = 0.012",
+        title=f"{len(pd):,} maximal Poisson-disk samples, r = 0.012 of the scan's box",
+        label="height above the lowest sample (mm)",
     )
     ax = fig.axes[0]
     ax.view_init(elev=10, azim=-75)
     ax.set_axis_off()
-    fig.delaxes(fig.axes[1])
     fig.savefig(OUT / "bunny_mps.png", dpi=110, bbox_inches="tight")
     spec = analysis.dda_spectrum(
         pd.points,
@@ -66,7 +66,7 @@ def headsq_meshes():
         mc,
         mesh,
         box=box,
-        view=(5, 180),
+        view=(15, 200),
         titles=[
             f"marching cubes ({len(mc.vertices):,} vertices)",
             f"isojax: Poisson-disk + restricted Delaunay ({len(mesh.vertices):,})",
