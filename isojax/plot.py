@@ -192,7 +192,7 @@ def spectrum(spec, *, bins: int = 24, hide_below: float = 0.3, title=None):
     a1.legend(fontsize=8, loc="lower right")
     a1.set_title("radial mean: P averaged over rings |f| = f", fontsize=9)
     a2.set_ylabel("anisotropy (dB)")
-    a2.set_title("anisotropy: variance / mean² over the ring", fontsize=9)
+    a2.set_title("anisotropy: ring variance / mean²", fontsize=9)
     fig.supxlabel("frequency f in cycles per mean sample spacing r̄ = √(area / n)", fontsize=9)
     if title:
         fig.suptitle(title)
