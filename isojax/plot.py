@@ -38,6 +38,7 @@ def _figure_class():
                 return buf.getvalue()
 
         Figure.__module__ = __name__  # pickles as isojax.plot.Figure (see __getattr__)
+        Figure.__qualname__ = "Figure"
         _FIGURE = Figure
     return _FIGURE
 
@@ -82,7 +83,8 @@ def samples(
             raise ValueError(f"values must have shape ({p.shape[0]},), got {values.shape}")
     fig = _figure((5, 5))
     ax = fig.add_subplot(projection="3d")
-    sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=values, s=size, cmap=cmap, linewidths=0)
+    colour = {} if values is None else {"c": values, "cmap": cmap}  # a cmap alone warns
+    sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=size, linewidths=0, **colour)
     lo, hi = p.min(axis=0), p.max(axis=0)
     ax.set_box_aspect(np.maximum(hi - lo, 1e-12))
     ax.set_xlabel("x")
