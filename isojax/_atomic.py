@@ -119,16 +119,12 @@ def atomic_open(path, mode: str = "wb", **kwargs):
             yield f
         return
     fd, tmp = _temp_in(target.parent, target.name)
-    try:
+    with _removed_on_error(tmp):
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
         _finish(tmp, target, _mode_for(target))
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 @contextlib.contextmanager
@@ -151,11 +147,18 @@ def atomic_path(path):
         return
     fd, tmp = _temp_in(target.parent, target.name)
     os.close(fd)
-    try:
+    with _removed_on_error(tmp):
         yield Path(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         _finish(tmp, target, _mode_for(target))
+
+
+@contextlib.contextmanager
+def _removed_on_error(tmp):
+    """Remove the temporary file if the block raises (or is interrupted), then re-raise."""
+    try:
+        yield
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

@@ -53,17 +53,10 @@ def _poly(p0, p1, p2, p3, s):
 
 
 @numba.njit(cache=True, nogil=True)
-def _first_root(p0, p1, p2, p3):
-    """Smallest root of the cubic in [0, 1], or -1 if none (exact sign analysis).
-
-    The cubic is monotone between its critical points, so it has a root in
-    ``[0, 1]`` iff its sign changes (or vanishes) between consecutive points of
-    ``{0, critical points in (0, 1), 1}``; the root is then refined by bisection.
-    """
-    knots = np.empty(4)
+def _knots(p0, p1, p2, p3, knots):
+    """``{0, critical points in (0, 1), 1}`` of the cubic, sorted; returns their count."""
     knots[0] = 0.0
     m = 1
-    # roots of 3 p3 s^2 + 2 p2 s + p1
     a, b, c = 3.0 * p3, 2.0 * p2, p1
     if a != 0.0:
         disc = b * b - 4.0 * a * c
@@ -86,7 +79,19 @@ def _first_root(p0, p1, p2, p3):
             knots[m] = r1
             m += 1
     knots[m] = 1.0
-    m += 1
+    return m + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_root(p0, p1, p2, p3):
+    """Smallest root of the cubic in [0, 1], or -1 if none (exact sign analysis).
+
+    The cubic is monotone between its critical points, so it has a root in
+    ``[0, 1]`` iff its sign changes (or vanishes) between consecutive points of
+    ``{0, critical points in (0, 1), 1}``; the root is then refined by bisection.
+    """
+    knots = np.empty(4)
+    m = _knots(p0, p1, p2, p3, knots)
     lo = knots[0]
     flo = _poly(p0, p1, p2, p3, lo)
     if flo == 0.0:
@@ -111,20 +116,29 @@ def _first_root(p0, p1, p2, p3):
     return -1.0
 
 
-@numba.njit(cache=True, nogil=True)
-def _crossing(p0, p1, keys, corners, org0, h, dims, out):
-    """First point of the segment ``p0 -> p1`` on the surface; its gradient in ``out``.
+@numba.njit(cache=True, nogil=True, inline="always")
+def _dda_axis(tmax):
+    """The axis whose voxel boundary the DDA walk crosses next."""
+    k = 0
+    if tmax[1] < tmax[k]:
+        k = 1
+    if tmax[2] < tmax[k]:
+        k = 2
+    return k
 
-    Walks the voxels the segment passes (3-D DDA); in each boundary cell the
-    field along the segment is a cubic. Returns True and writes
-    ``out = (x, grad F(x))`` (6 numbers) when there is a crossing.
-    """
-    g0 = np.empty(3)
-    d = np.empty(3)
-    cell = np.empty(3, np.int64)
-    step = np.empty(3, np.int64)
-    tmax = np.empty(3)
-    tdel = np.empty(3)
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cell_row(keys, dims, i, j, l):
+    """Table row of voxel ``(i, j, l)``, or -1 (outside the grid, or not a boundary cell)."""
+    if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= l < dims[2]:
+        return _find(keys, i + dims[0] * (j + dims[1] * l))
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
+def _dda_start(p0, p1, org0, h, g0, d, cell, step, tmax, tdel):
+    """Set up a 3-D DDA walk of the voxels along ``p0 -> p1`` (Amanatides-Woo): the
+    start in grid units ``g0``, direction ``d``, first voxel, steps and crossing times."""
     for k in range(3):
         g0[k] = (p0[k] - org0[k]) / h[k]
         d[k] = (p1[k] - org0[k]) / h[k] - g0[k]
@@ -141,45 +155,57 @@ def _crossing(p0, p1, keys, corners, org0, h, dims, out):
             step[k] = 0
             tmax[k] = np.inf
             tdel[k] = np.inf
+
+
+@numba.njit(cache=True, nogil=True)
+def _crossing(p0, p1, keys, corners, org0, h, dims, out):
+    """First point of the segment ``p0 -> p1`` on the surface; its gradient in ``out``.
+
+    Walks the voxels the segment passes (3-D DDA); in each boundary cell the
+    field along the segment is a cubic. Returns True and writes
+    ``out = (x, grad F(x))`` (6 numbers) when there is a crossing.
+    """
+    g0 = np.empty(3)
+    d = np.empty(3)
+    cell = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    tmax = np.empty(3)
+    tdel = np.empty(3)
+    _dda_start(p0, p1, org0, h, g0, d, cell, step, tmax, tdel)
     s = 0.0
     for _ in range(1 << 20):
-        k = 0
-        if tmax[1] < tmax[k]:
-            k = 1
-        if tmax[2] < tmax[k]:
-            k = 2
+        k = _dda_axis(tmax)
         s1 = min(tmax[k], 1.0)
         if s1 > s:
             i, j, l = cell[0], cell[1], cell[2]
-            if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= l < dims[2]:
-                row = _find(keys, i + dims[0] * (j + dims[1] * l))
-                if row >= 0:
-                    f = corners[row]
-                    u0 = g0[0] + s * d[0] - i
-                    v0 = g0[1] + s * d[1] - j
-                    w0 = g0[2] + s * d[2] - l
-                    ds = s1 - s
-                    q0, q1, q2, q3 = _cubic(f, u0, v0, w0, d[0] * ds, d[1] * ds, d[2] * ds)
-                    root = _first_root(q0, q1, q2, q3)
-                    if root >= 0.0:
-                        u = u0 + root * d[0] * ds
-                        v = v0 + root * d[1] * ds
-                        w = w0 + root * d[2] * ds
-                        for m in range(3):
-                            out[m] = p0[m] + (s + root * ds) * (p1[m] - p0[m])
-                        # gradient of the trilinear interpolant, world units
-                        fx0 = (f[1] - f[0]) * (1 - v) + (f[3] - f[2]) * v
-                        fx1 = (f[5] - f[4]) * (1 - v) + (f[7] - f[6]) * v
-                        fy0 = (f[2] - f[0]) * (1 - u) + (f[3] - f[1]) * u
-                        fy1 = (f[6] - f[4]) * (1 - u) + (f[7] - f[5]) * u
-                        f00 = f[0] + (f[1] - f[0]) * u
-                        f10 = f[2] + (f[3] - f[2]) * u
-                        f01 = f[4] + (f[5] - f[4]) * u
-                        f11 = f[6] + (f[7] - f[6]) * u
-                        out[3] = (fx0 * (1 - w) + fx1 * w) / h[0]
-                        out[4] = (fy0 * (1 - w) + fy1 * w) / h[1]
-                        out[5] = ((f01 - f00) * (1 - v) + (f11 - f10) * v) / h[2]
-                        return True
+            row = _cell_row(keys, dims, i, j, l)
+            if row >= 0:
+                f = corners[row]
+                u0 = g0[0] + s * d[0] - i
+                v0 = g0[1] + s * d[1] - j
+                w0 = g0[2] + s * d[2] - l
+                ds = s1 - s
+                q0, q1, q2, q3 = _cubic(f, u0, v0, w0, d[0] * ds, d[1] * ds, d[2] * ds)
+                root = _first_root(q0, q1, q2, q3)
+                if root >= 0.0:
+                    u = u0 + root * d[0] * ds
+                    v = v0 + root * d[1] * ds
+                    w = w0 + root * d[2] * ds
+                    for m in range(3):
+                        out[m] = p0[m] + (s + root * ds) * (p1[m] - p0[m])
+                    # gradient of the trilinear interpolant, world units
+                    fx0 = (f[1] - f[0]) * (1 - v) + (f[3] - f[2]) * v
+                    fx1 = (f[5] - f[4]) * (1 - v) + (f[7] - f[6]) * v
+                    fy0 = (f[2] - f[0]) * (1 - u) + (f[3] - f[1]) * u
+                    fy1 = (f[6] - f[4]) * (1 - u) + (f[7] - f[5]) * u
+                    f00 = f[0] + (f[1] - f[0]) * u
+                    f10 = f[2] + (f[3] - f[2]) * u
+                    f01 = f[4] + (f[5] - f[4]) * u
+                    f11 = f[6] + (f[7] - f[6]) * u
+                    out[3] = (fx0 * (1 - w) + fx1 * w) / h[0]
+                    out[4] = (fy0 * (1 - w) + fy1 * w) / h[1]
+                    out[5] = ((f01 - f00) * (1 - v) + (f11 - f10) * v) / h[2]
+                    return True
             s = s1
         if s1 >= 1.0:
             return False

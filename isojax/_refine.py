@@ -62,7 +62,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from ._rdt import _cubic, _find, _poly
+from ._rdt import _cell_row, _cubic, _dda_axis, _dda_start, _knots, _poly
 
 KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "distance")
 _FAR = 0.5  # a probe farther than this times its nearest-sample distance from the mesh
@@ -73,36 +73,6 @@ _MIN_SCALE = 1.0 / 32.0  # no point is inserted with a ball smaller than this ti
 
 
 # ----------------------------------------------------------------------------- kernels
-
-
-@numba.njit(cache=True, nogil=True)
-def _knots(p0, p1, p2, p3, knots):
-    """``{0, critical points in (0, 1), 1}`` of the cubic, sorted; returns their count."""
-    knots[0] = 0.0
-    m = 1
-    a, b, c = 3.0 * p3, 2.0 * p2, p1
-    if a != 0.0:
-        disc = b * b - 4.0 * a * c
-        if disc > 0.0:
-            sq = np.sqrt(disc)
-            q = -0.5 * (b + sq) if b >= 0.0 else -0.5 * (b - sq)
-            r1 = q / a
-            r2 = c / q if q != 0.0 else r1
-            if r1 > r2:
-                r1, r2 = r2, r1
-            if 0.0 < r1 < 1.0:
-                knots[m] = r1
-                m += 1
-            if 0.0 < r2 < 1.0 and r2 != r1:
-                knots[m] = r2
-                m += 1
-    elif b != 0.0:
-        r1 = -c / b
-        if 0.0 < r1 < 1.0:
-            knots[m] = r1
-            m += 1
-    knots[m] = 1.0
-    return m + 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -122,76 +92,56 @@ def _all_crossings(p0, p1, pa, keys, corners, org0, h, dims, far):
     tdel = np.empty(3)
     knots = np.empty(4)
     far[3] = -1.0
-    for k in range(3):
-        g0[k] = (p0[k] - org0[k]) / h[k]
-        d[k] = (p1[k] - org0[k]) / h[k] - g0[k]
-        cell[k] = np.int64(np.floor(g0[k]))
-        if d[k] > 0.0:
-            step[k] = 1
-            tmax[k] = (cell[k] + 1 - g0[k]) / d[k]
-            tdel[k] = 1.0 / d[k]
-        elif d[k] < 0.0:
-            step[k] = -1
-            tmax[k] = (cell[k] - g0[k]) / d[k]
-            tdel[k] = -1.0 / d[k]
-        else:
-            step[k] = 0
-            tmax[k] = np.inf
-            tdel[k] = np.inf
+    _dda_start(p0, p1, org0, h, g0, d, cell, step, tmax, tdel)
     count = 0
     s = 0.0
     for _ in range(1 << 20):
-        k = 0
-        if tmax[1] < tmax[k]:
-            k = 1
-        if tmax[2] < tmax[k]:
-            k = 2
+        k = _dda_axis(tmax)
         s1 = min(tmax[k], 1.0)
         if s1 > s:
             i, j, l = cell[0], cell[1], cell[2]
-            if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= l < dims[2]:
-                row = _find(keys, i + dims[0] * (j + dims[1] * l))
-                if row >= 0:
-                    f = corners[row]
-                    ds = s1 - s
-                    q0, q1, q2, q3 = _cubic(
-                        f,
-                        g0[0] + s * d[0] - i,
-                        g0[1] + s * d[1] - j,
-                        g0[2] + s * d[2] - l,
-                        d[0] * ds,
-                        d[1] * ds,
-                        d[2] * ds,
-                    )
-                    m = _knots(q0, q1, q2, q3, knots)
-                    lo = knots[0]
-                    flo = _poly(q0, q1, q2, q3, lo)
-                    for kk in range(1, m):
-                        hi = knots[kk]
-                        fhi = _poly(q0, q1, q2, q3, hi)
-                        if (flo < 0.0) != (fhi < 0.0):
-                            a_, b_, fa = lo, hi, flo
-                            for _it in range(60):
-                                mid = 0.5 * (a_ + b_)
-                                fm = _poly(q0, q1, q2, q3, mid)
-                                if mid == a_ or mid == b_:
-                                    break
-                                if (fm < 0.0) == (fa < 0.0):
-                                    a_, fa = mid, fm
-                                else:
-                                    b_ = mid
-                            t = s + 0.5 * (a_ + b_) * ds
-                            count += 1
-                            dist = 0.0
+            row = _cell_row(keys, dims, i, j, l)
+            if row >= 0:
+                f = corners[row]
+                ds = s1 - s
+                q0, q1, q2, q3 = _cubic(
+                    f,
+                    g0[0] + s * d[0] - i,
+                    g0[1] + s * d[1] - j,
+                    g0[2] + s * d[2] - l,
+                    d[0] * ds,
+                    d[1] * ds,
+                    d[2] * ds,
+                )
+                m = _knots(q0, q1, q2, q3, knots)
+                lo = knots[0]
+                flo = _poly(q0, q1, q2, q3, lo)
+                for kk in range(1, m):
+                    hi = knots[kk]
+                    fhi = _poly(q0, q1, q2, q3, hi)
+                    if (flo < 0.0) != (fhi < 0.0):
+                        a_, b_, fa = lo, hi, flo
+                        for _it in range(60):
+                            mid = 0.5 * (a_ + b_)
+                            fm = _poly(q0, q1, q2, q3, mid)
+                            if mid == a_ or mid == b_:
+                                break
+                            if (fm < 0.0) == (fa < 0.0):
+                                a_, fa = mid, fm
+                            else:
+                                b_ = mid
+                        t = s + 0.5 * (a_ + b_) * ds
+                        count += 1
+                        dist = 0.0
+                        for mm in range(3):
+                            x = p0[mm] + t * (p1[mm] - p0[mm])
+                            dist += (x - pa[mm]) ** 2
+                        dist = np.sqrt(dist)
+                        if dist > far[3]:
+                            far[3] = dist
                             for mm in range(3):
-                                x = p0[mm] + t * (p1[mm] - p0[mm])
-                                dist += (x - pa[mm]) ** 2
-                            dist = np.sqrt(dist)
-                            if dist > far[3]:
-                                far[3] = dist
-                                for mm in range(3):
-                                    far[mm] = p0[mm] + t * (p1[mm] - p0[mm])
-                        lo, flo = hi, fhi
+                                far[mm] = p0[mm] + t * (p1[mm] - p0[mm])
+                    lo, flo = hi, fhi
             s = s1
         if s1 >= 1.0:
             break
@@ -269,6 +219,14 @@ def _link_components(faces: np.ndarray, n: int) -> np.ndarray:
     return np.bincount(pairs // code.size, minlength=n)
 
 
+def _largest_ball(group: np.ndarray, facet: np.ndarray, dface: np.ndarray) -> np.ndarray:
+    """Per distinct ``group`` value (an edge, a vertex), its facet with the largest
+    surface Delaunay ball ``dface``."""
+    order = np.lexsort((-dface[facet], group))
+    first = np.r_[True, group[order][1:] != group[order][:-1]]
+    return facet[order][first]
+
+
 def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
     """Violations per kind of one RDT, and candidate points ``(x, d, kind)`` to insert.
 
@@ -306,10 +264,7 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
         hit = bad[inv]
         if hit.any():
             # per bad edge, its incident facet with the largest surface Delaunay ball
-            e, fi = inv[hit], face_of[hit]
-            order = np.lexsort((-dface[fi], e))
-            first = np.r_[True, e[order][1:] != e[order][:-1]]
-            best = fi[order][first]
+            best = _largest_ball(inv[hit], face_of[hit], dface)
             cand_x.append(xs[best])
             cand_d.append(dface[best])
             cand_k.append(np.full(best.size, 1))
@@ -325,10 +280,7 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
         fi = np.repeat(np.arange(nf), 3)
         sel = bad_umb[fv] & ~bad_vertex[fv]  # vertices of bad edges have candidates already
         if sel.any():
-            v, f = fv[sel], fi[sel]
-            order = np.lexsort((-dface[f], v))
-            first = np.r_[True, v[order][1:] != v[order][:-1]]
-            best = f[order][first]
+            best = _largest_ball(fv[sel], fi[sel], dface)
             cand_x.append(xs[best])
             cand_d.append(dface[best])
             cand_k.append(np.full(best.size, 3))

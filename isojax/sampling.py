@@ -233,27 +233,31 @@ def build_table(corners, origin, size, level, valid, opts: TableOptions) -> Regi
     )
 
 
-def _options(density, mode, weights, regions, tiles, batch_size) -> SampleOptions:
+def _options(
+    density=None,
+    mode="iid",
+    weights="continuous",
+    regions=DEFAULT_REGIONS,
+    tiles=DEFAULT_TILES,
+    batch_size=1 << 20,
+) -> SampleOptions:
     return SampleOptions(TableOptions(weights, regions, tiles), density, mode, batch_size)
 
 
-def sample_with_normals(
-    key: jax.Array,
-    surf: Isosurface,
-    n: int,
-    *,
-    density: Callable | None = None,
-    mode: str = "iid",
-    weights: str = "continuous",
-    regions: str = DEFAULT_REGIONS,
-    tiles: int = DEFAULT_TILES,
-    batch_size: int = 1 << 20,
-    progress: Callable[[int], None] | None = None,
-):
-    """Like :func:`sample`, also returning unit normals ``(n, 3)`` (gradient direction)."""
+def sample_with_normals(key: jax.Array, surf: Isosurface, n: int, *, progress=None, **options):
+    """Like :func:`sample` (the same keyword options), also returning unit normals
+    ``(n, 3)`` (the gradient direction, toward larger values):
+    ``points, normals, info``."""
+    unknown = set(options) - {"density", "mode", "weights", "regions", "tiles", "batch_size"}
+    if unknown:
+        raise TypeError(
+            f"sample_with_normals() got unexpected keyword arguments {sorted(unknown)}; it "
+            "takes the options of isojax.sample"
+        )
     frame = _frame.of(surf)
-    density = _frame.world_fn(frame, density)  # user functions see scanner points
-    opts = _options(density, mode, weights, regions, tiles, batch_size)
+    # user functions see scanner points
+    density = _frame.world_fn(frame, options.pop("density", None))
+    opts = _options(density, **options)
     pts, nrm, info = _sample(key, surf, n, opts, normals=True, progress=progress)
     return _frame.to_world(frame, pts), _frame.rotate(frame, nrm), info
 
