@@ -1,4 +1,4 @@
-"""Refinement of a restricted Delaunay mesh to the topological ball property (DESIGN §7).
+"""Refinement of a restricted Delaunay mesh to the topological ball property (docs/design.md §7).
 
 The restricted Delaunay triangulation (RDT) of a sample is homeomorphic to the surface
 when every Voronoi face that meets the surface meets it in a topological ball

@@ -1,4 +1,4 @@
-"""Removing islands and cavities below a size before meshing (noisy scans, DESIGN §7).
+"""Removing islands and cavities below a size before meshing (noisy scans, docs/design.md §7).
 
 The exact topology of a CT at a threshold can mean thousands of tiny components. The
 mesh of :func:`isojax.restricted_delaunay` reproduces them (it is exact by default);
