@@ -92,8 +92,15 @@ def _build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "volume",
             metavar="VOLUME",
-            help="a volume file (.npy .npz .nrrd .nhdr .nii .nii.gz .tif .tiff, or a directory "
-            "of TIFF slices) or the name of a built-in example (see 'isojax examples')",
+            help="a volume file (.npy .npz .nrrd .nhdr .nii .nii.gz .tif .tiff .dcm, or a "
+            "directory of TIFF slices or DICOM files) or the name of a built-in example (see "
+            "'isojax examples')",
+        )
+        p.add_argument(
+            "--series",
+            default=None,
+            metavar="UID",
+            help="DICOM: the SeriesInstanceUID to read from a folder with several series",
         )
         p.add_argument(
             "--level",
@@ -302,7 +309,7 @@ def _load_surface(args):
         level = args.level
     if not math.isfinite(level):
         raise CLIError(f"--level must be a finite number, got {level}")
-    vol = isojax.load(args.volume, spacing=args.spacing)
+    vol = isojax.load(args.volume, spacing=args.spacing, series=args.series)
     if not isinstance(vol, isojax.Volume):  # a zarr store: chunked, possibly larger than memory
         raise CLIError(
             f"{args.volume} is a chunked (zarr) volume; the command line works on volumes in "

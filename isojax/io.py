@@ -13,7 +13,8 @@ suffix             reader, and where spacing / origin come from
 ``.nii .nii.gz``   ``nibabel``; the affine (spacing, orientation, origin)
 ``.tif .tiff``     ``tifffile``; a multi-page stack, pages are z slices
 directory          every ``.tif``/``.tiff`` file in it, sorted by name, as z
-                   slices
+                   slices; else the DICOM series in it (:mod:`isojax._dicom`)
+``.dcm``, list     a DICOM series (``pydicom``, extra ``dicom``): LPS, HU
 =================  ==========================================================
 
 Headerless binary files are read with :func:`load_raw`, which needs the shape
@@ -38,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from isojax import _frame
+from isojax import _dicom, _frame
 from isojax import examples as _examples
 from isojax._atomic import atomic_open
 from isojax.chunked import ChunkedVolume, open_zarr
@@ -47,7 +48,7 @@ from isojax.volume import Volume
 __all__ = ["SUPPORTED_FORMATS", "load", "load_raw", "save_npz"]
 
 #: Suffixes understood by :func:`load` (a directory of TIFF slices is also accepted).
-SUPPORTED_FORMATS = (".npy", ".npz", ".nrrd", ".nhdr", ".nii", ".nii.gz", ".tif", ".tiff")
+SUPPORTED_FORMATS = (".npy", ".npz", ".nrrd", ".nhdr", ".nii", ".nii.gz", ".tif", ".tiff", ".dcm")
 
 _TIFF_SUFFIXES = (".tif", ".tiff")
 
@@ -682,6 +683,10 @@ def _load_tiff(path: Path):
     return _zyx_to_xyz(arr, path), 1.0, 0.0
 
 
+def _has_tiff(path: Path) -> bool:
+    return any(p.is_file() and p.suffix.lower() in _TIFF_SUFFIXES for p in path.iterdir())
+
+
 def _load_tiff_dir(path: Path):
     files = sorted(
         (p for p in path.iterdir() if p.is_file() and p.suffix.lower() in _TIFF_SUFFIXES),
@@ -714,6 +719,7 @@ def load(
     key: str | None = None,
     allow_outside: bool = False,
     oriented: bool = True,
+    series: str | None = None,
 ) -> Volume | ChunkedVolume:
     """Load a 3-D scan, or a built-in example, as a :class:`Volume`.
 
@@ -745,6 +751,15 @@ def load(
         * directory: each ``.tif``/``.tiff`` file is one z slice ``(y, x)``,
           in order of file name (digit runs compare as numbers, so
           ``s2.tif`` comes before ``s10.tif``).
+        * DICOM (needs pydicom, ``pip install 'isojax[dicom]'``): a directory
+          without TIFF slices (its DICOM files; others are skipped), a list of
+          files, or one ``.dcm`` file (the series it belongs to, from its
+          folder). Slices are sorted along the slice normal, the rescale is
+          applied (HU for CT), spacing is ``PixelSpacing`` and the distance
+          between slice positions (not ``SliceThickness``), and
+          ``ImageOrientationPatient``/``ImagePositionPatient`` give the
+          direction and origin (LPS mm). Mixed series, gaps, uneven steps and
+          tilted stacks are refused, naming the files.
 
         Orientation is applied: the NRRD ``space directions`` (unit vectors,
         their lengths are the spacing) and ``space origin``, and the NIfTI
@@ -761,6 +776,9 @@ def load(
         ``False``: ignore rotations and flips, keep only positive voxel sizes
         and the origin (voxel-aligned coordinates, the behaviour before
         orientation was supported; also loads sheared grids).
+    series : str, optional
+        DICOM only: the ``SeriesInstanceUID`` to read from a folder (or list)
+        holding several series (the error lists them).
     allow_outside : bool
         Let an NRRD header's ``data file`` lie outside the header's folder.
         By default such a file (after resolving symbolic links) is refused
@@ -793,6 +811,9 @@ def load(
     TypeError
         If the values are not a real numeric array.
     """
+    if isinstance(path, list | tuple):  # the files of one DICOM series
+        values, sp, origin, direction = _dicom.load_series(path, series=series, oriented=oriented)
+        return _volume(values, sp, origin, spacing, "DICOM series", direction)
     if isinstance(path, str) and path in _examples.EXAMPLES and not os.path.exists(path):
         vol = _examples.example(path)
         if spacing is not None:
@@ -811,6 +832,16 @@ def load(
         return open_zarr(p, spacing=spacing, key=key)
     if key is not None and _suffix(p) != ".npz":
         raise ValueError(f"key={key!r} only applies to .npz and zarr files, not {p.name!r}")
+    dicom = (p.is_dir() and not _has_tiff(p)) or _suffix(p) == ".dcm"
+    if series is not None and not dicom:
+        raise ValueError(f"series={series!r} only applies to DICOM series, not {p.name!r}")
+    if dicom:
+        if not p.is_dir():
+            _check_regular(p)
+        folder = p if p.is_dir() else p.parent
+        uid = series if p.is_dir() or series is not None else _dicom.series_of(p)
+        values, sp, origin, direction = _dicom.load_series(folder, series=uid, oriented=oriented)
+        return _volume(values, sp, origin, spacing, p, direction)
 
     direction = None
     if p.is_dir():
