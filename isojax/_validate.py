@@ -102,15 +102,15 @@ def check_density_values(phi, codes) -> None:
         )
 
 
-def check_radius(radius) -> float:
+def check_radius(radius, name: str = "radius", unit: str = "normalised unit") -> float:
     if isinstance(radius, bool):
-        raise TypeError(f"radius must be a positive number, got {radius!r}")
+        raise TypeError(f"{name} must be a positive number, got {radius!r}")
     try:
         r = float(radius)
     except (TypeError, ValueError) as e:
-        raise TypeError(f"radius must be a positive number, got {radius!r}") from e
+        raise TypeError(f"{name} must be a positive number, got {radius!r}") from e
     if not (math.isfinite(r) and r > 0):
-        raise ValueError(f"radius must be a positive finite number (normalised unit), got {r}")
+        raise ValueError(f"{name} must be a positive finite number ({unit}), got {r}")
     return r
 
 

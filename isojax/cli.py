@@ -17,7 +17,10 @@
     isojax examples
 
 ``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
-example (then ``--level`` defaults to the example's isovalue). User errors are
+example (then ``--level`` defaults to the example's isovalue). ``-r R`` is in the
+normalised unit (the loaded volume's longest box edge = 1, also with
+``--close``), ``-r 2mm`` in world units; a radius that would give fewer than 20
+samples is refused with a suggestion. User errors are
 reported as ``isojax: error: <message>`` on stderr with exit code 2.
 
 Every output is written to a temporary file in the output's folder and renamed
@@ -45,6 +48,10 @@ PROG = "isojax"
 OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
 MESH_FORMATS = (".ply", ".obj", ".stl", ".off")
 MESH_GRADE = 0.15
+#: Fewer expected samples than this: the radius is taken for a unit mistake.
+MIN_SAMPLES = 20
+#: The sample count that the error for an oversized radius suggests a radius for.
+SUGGEST_SAMPLES = 10_000
 PROGRESS_MIN_POINTS = 1_000_000
 DEFAULT_AREA_N = 1_000_000
 
@@ -62,6 +69,29 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.print_usage(sys.stderr)
         self.exit(2, f"{PROG}: error: {message}\n")
+
+
+class Radius(float):
+    """A ``-r`` value: a float, with ``world`` true for a number given with ``mm``."""
+
+    world: bool = False
+
+
+def _radius(text: str) -> Radius:
+    """``-r 0.01`` (normalised unit) or ``-r 2mm`` (world units, the volume's mm)."""
+    t = text.strip().lower()
+    world = t.endswith("mm")
+    num = t[:-2].strip() if world else t
+    try:
+        x = float(num)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number (normalised unit, longest box edge = 1) or a number with "
+            f"'mm' (world units, e.g. 2mm), got {text!r}"
+        ) from None
+    r = Radius(x)
+    r.world = world
+    return r
 
 
 def _count(text: str) -> int:
@@ -175,9 +205,10 @@ def _build_parser() -> argparse.ArgumentParser:
     size.add_argument(
         "-r",
         "--radius",
-        type=float,
+        type=_radius,
         metavar="R",
-        help="disk radius in the normalised unit (the volume's longest box edge = 1)",
+        help="disk radius: a number in the normalised unit (the volume's longest box edge = "
+        "1), or with 'mm' in world units (e.g. -r 2mm)",
     )
     size.add_argument(
         "--count", type=_count, metavar="N", help="search the radius that gives N points (1 %%)"
@@ -201,11 +232,12 @@ def _build_parser() -> argparse.ArgumentParser:
     pm.add_argument(
         "-r",
         "--radius",
-        type=float,
+        type=_radius,
         required=True,
         metavar="R",
-        help="disk radius in the normalised unit (the volume's longest box edge = 1); "
-        "edges come out in [R, 2R]",
+        help="disk radius: a number in the normalised unit (the loaded volume's longest box "
+        "edge = 1, also with --close), or with 'mm' in world units (e.g. -r 2mm); edges come "
+        "out in [R, 2R]",
     )
     add_adaptive_args(pm)
     pm.add_argument(
@@ -309,7 +341,7 @@ def _load_surface(args):
         level = args.level
     if not math.isfinite(level):
         raise CLIError(f"--level must be a finite number, got {level}")
-    vol = isojax.load(args.volume, spacing=args.spacing, series=args.series)
+    vol = isojax.load(args.volume, spacing=args.spacing, series=getattr(args, "series", None))
     if not isinstance(vol, isojax.Volume):  # a zarr store: chunked, possibly larger than memory
         raise CLIError(
             f"{args.volume} is a chunked (zarr) volume; the command line works on volumes in "
@@ -507,17 +539,19 @@ def _cmd_poisson(args) -> int:
         _check_n(args.count, "--count")
     vol, surf, level = _load_surface(args)
     key = jax.random.key(args.seed)
-    adaptive = None
+    adaptive = r_world = None
+    if args.radius is not None:
+        r_world = _world_radius(args.radius, vol, surf)
     if args.adaptive:
         if args.radius is None:
             raise CLIError("--adaptive needs a base radius -r (not --count)")
-        adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam)
+        adaptive = isojax.curvature_radius(vol, surf, r_world / surf.scale, args.lam)
     progress = None if args.quiet else _Progress(args.count)
     try:
         pd, info = isojax.poisson_disk(
             key,
             surf,
-            args.radius,
+            radius_world=r_world,
             count=args.count,
             adaptive=adaptive,
             lam=args.lam,
@@ -536,6 +570,7 @@ def _cmd_poisson(args) -> int:
                 radii=pd.radii,
                 level=np.float64(level),
                 radius=np.float64(info.radius),
+                radius_world=np.float64(pd.radius_world),
             )
     elif fmt == ".ply":
         write_ply(args.output, points, radius=radii)
@@ -566,18 +601,20 @@ def _cmd_mesh(args) -> int:
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
+    r_world = _world_radius(args.radius, vol, surf)  # of the loaded volume: --close keeps it
     if args.close:
         vol = isojax.close_surface(vol, level, inside=inside)
         surf = isojax.isosurface(vol, level)
     adaptive = None
     if args.adaptive:
-        adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam, grade=args.grade)
+        r = r_world / surf.scale
+        adaptive = isojax.curvature_radius(vol, surf, r, args.lam, grade=args.grade)
     progress = None if args.quiet else _Progress(None)
     try:
         pd, info = isojax.poisson_disk(
             jax.random.key(args.seed),
             surf,
-            args.radius,
+            radius_world=r_world,
             adaptive=adaptive,
             lam=args.lam,
             progress=progress,
@@ -607,6 +644,34 @@ def _cmd_mesh(args) -> int:
     if md["box_boundary_edges"] and not args.close:
         print("the surface is cut by the volume's box; --close closes it there")
     return 0
+
+
+def _world_radius(radius: Radius, vol, surf) -> float:
+    """``-r`` in world units; an oversized one (too few samples) is refused, naming the
+    unit and the radius that gives about :data:`SUGGEST_SAMPLES` samples."""
+    import jax
+
+    import isojax
+
+    r = float(radius)
+    if not (math.isfinite(r) and r > 0):
+        raise CLIError(f"-r: the radius must be a positive finite number, got {radius}")
+    r_world = r if radius.world else r * vol.scale
+    if radius.world:
+        given = f"-r {r:g}mm (world units)"
+    else:
+        given = f"-r {r:g} (normalised unit: 1 = the volume's longest box edge, {vol.scale:g} mm)"
+    key = jax.random.key(0)
+    expect = isojax.expected_count(key, surf, r_world / surf.scale)
+    if expect < MIN_SAMPLES:
+        best = isojax.radius_for_count(key, surf, SUGGEST_SAMPLES) * surf.scale
+        raise CLIError(
+            f"{given} is too large for this surface: it would give about {expect:.2g} "
+            f"samples (at least {MIN_SAMPLES} needed). For about {SUGGEST_SAMPLES:,} "
+            f"samples use -r {best:.3g}mm (world units) or -r {best / vol.scale:.3g} "
+            "(normalised unit)"
+        )
+    return r_world
 
 
 def _load_mesh(path: str):

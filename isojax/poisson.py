@@ -70,7 +70,15 @@ from .sampling import DEFAULT_REGIONS, TableOptions, table_for
 from .sizing import curvature_radius, radius_field
 from .surface import Isosurface
 
-__all__ = ["poisson_disk", "coverage", "curvature_radius", "PoissonDisk", "PoissonDiskInfo"]
+__all__ = [
+    "poisson_disk",
+    "coverage",
+    "curvature_radius",
+    "expected_count",
+    "radius_for_count",
+    "PoissonDisk",
+    "PoissonDiskInfo",
+]
 
 # Random sequential adsorption of disks with exclusion distance r saturates at
 # a coverage of 0.547 of disks of radius r/2: 0.547 * 4 / pi = 0.70 points per r^2.
@@ -145,6 +153,11 @@ class PoissonDisk:
     @property
     def adaptive(self) -> bool:
         return self.field is not None
+
+    @property
+    def radius_world(self) -> float:
+        """The base radius ``r`` in world units."""
+        return self.radius * self.scale
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -370,6 +383,7 @@ def poisson_disk(
     surf: Isosurface,
     radius: float | None = None,
     *,
+    radius_world: float | None = None,
     count: int | None = None,
     adaptive=None,
     lam: float = 8.0,
@@ -388,6 +402,10 @@ def poisson_disk(
         The disk radius ``r`` in the normalised unit (longest bounding-box edge
         of the volume = 1, as in the paper). Samples are at least ``r`` apart
         and every surface point is within ``r`` of one.
+    radius_world : float, optional
+        Instead of ``radius``: ``r`` in world units (the volume's, e.g. mm),
+        ``radius = radius_world / surf.scale``. :func:`expected_count` and
+        :func:`radius_for_count` help to choose it.
     count : int, optional
         Instead of ``radius``: search the radius whose maximal sampling has
         ``count`` points within 1 % (at least 1 point); ``info.radius`` reports it.
@@ -395,7 +413,8 @@ def poisson_disk(
         Adaptive sampling with ``r(x)`` in ``[radius, lam * radius]``: an
         ``(M, 8)`` array of radii at the corners of the surface table's cells
         (e.g. :func:`curvature_radius`) or a function of world points
-        ``(n, 3) -> (n,)`` radii (normalised unit), evaluated at those corners.
+        ``(n, 3) -> (n,)`` radii (normalised unit, also with ``radius_world``),
+        evaluated at those corners.
         Either way ``r(x)`` is the trilinear interpolant of the corner values.
         Conflict rule (the paper's): ``|p - q| >= max(r(p), r(q))``.
     lam : float
@@ -427,8 +446,13 @@ def poisson_disk(
             "poisson_disk needs cells of one size (a table from isojax.isosurface of a Volume); "
             "this table's cells differ in size"
         )
-    if (radius is None) == (count is None):
-        raise TypeError("give exactly one of radius=... or count=...")
+    if sum(x is not None for x in (radius, radius_world, count)) != 1:
+        raise TypeError(
+            "give exactly one of radius=... (normalised unit), radius_world=... (world units) "
+            "or count=..."
+        )
+    if radius_world is not None:
+        radius = check_radius(radius_world, "radius_world", "world units") / surf.scale
     lam = check_lam(lam) if adaptive is not None and adaptive is not False else 1.0
     if count is not None:
         if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
@@ -644,6 +668,36 @@ def _count_mode(key, surf, count, adaptive, lam, opts, progress):
         r = r_new
     pd, info = best
     return pd, info._replace(seconds=time.perf_counter() - t0)
+
+
+def expected_count(key: jax.Array, surf: Isosurface, radius: float) -> float:
+    """About how many samples a maximal uniform sampling with ``radius`` (normalised
+    unit) has: the jamming density of random sequential adsorption times the area
+    (from one pilot batch of unbiased darts) over ``r^2``; within a few per cent for
+    radii well below the surface's feature size.
+
+    >>> import jax, isojax
+    >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
+    >>> n = isojax.expected_count(jax.random.key(0), surf, 0.05)
+    >>> pd, _ = isojax.poisson_disk(jax.random.key(1), surf, radius=0.05)
+    >>> 0.9 < len(pd) / n < 1.1
+    True
+    """
+    key = check_key(key)
+    check_surface(surf)
+    r_w = check_radius(radius) * surf.scale
+    seeds = seeds_from_key(derive(key, Salt.POISSON))
+    area, _ = _area_estimate(table_for(surf, TableOptions("continuous", DEFAULT_REGIONS)), seeds)
+    return RSA_DENSITY * area / (r_w * r_w)
+
+
+def radius_for_count(key: jax.Array, surf: Isosurface, count: int = 10_000) -> float:
+    """The radius (normalised unit) whose maximal uniform sampling has about ``count``
+    samples (:func:`expected_count` inverted; ``poisson_disk(count=...)`` hits a count
+    within 1 % by search). Multiply by ``surf.scale`` for world units."""
+    if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
+        raise ValueError(f"count must be a positive integer, got {count!r}")
+    return math.sqrt(expected_count(key, surf, 1.0) / count)
 
 
 def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_000):
