@@ -114,6 +114,27 @@ def check_radius(radius, name: str = "radius", unit: str = "normalised unit") ->
     return r
 
 
+def check_inside(inside, surf) -> str:
+    """``"below"`` or ``"above"``; ``"auto"`` is the guess that :func:`isojax.isosurface`
+    made from the volume's border (``surf.inside``, as :func:`isojax.inside_of`)."""
+    if inside not in ("auto", "below", "above"):
+        raise ValueError(
+            "inside must be 'auto' (guess from the volume's border), 'below' (F < level is "
+            f"inside, e.g. signed distances) or 'above' (F > level, e.g. bone in CT), got "
+            f"{inside!r}"
+        )
+    if inside != "auto":
+        return inside
+    guess = getattr(surf, "inside", None)
+    if guess is None:
+        raise ValueError(
+            "inside='auto' needs the guess isojax.isosurface makes from the volume's border, "
+            "and this table has none (built under jit, or by hand): pass inside='below' or "
+            "'above', e.g. inside=isojax.inside_of(vol, level)"
+        )
+    return guess
+
+
 def check_lam(lam) -> float:
     try:
         lam = float(lam)

@@ -5,8 +5,8 @@
 
     isojax sample VOLUME [--level C] -n N [--seed S] [--density EXPR]
                   [--mode iid|stratified] [--weights continuous|step]
-                  [--regions bbox|tiles|face] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz)
-                  [--quiet]
+                  [--regions bbox|tiles|face] [--spacing SX SY SZ] [--inside auto|below|above]
+                  -o OUT.(npz|ply|xyz) [--quiet]
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
     isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
                   [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
@@ -149,6 +149,15 @@ def _build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
 
+    def add_inside_arg(p):
+        p.add_argument(
+            "--inside",
+            choices=("auto", "below", "above"),
+            default="auto",
+            help="which side of the level is the solid, for outward normals: 'below' "
+            "(distance fields), 'above' (CT), or 'auto' (from the volume's border; default)",
+        )
+
     def add_adaptive_args(p):
         p.add_argument(
             "--adaptive",
@@ -183,6 +192,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="output file: .npz (points, normals, level), .ply (binary point cloud with "
         "normals) or .xyz (text 'x y z nx ny nz')",
     )
+    add_inside_arg(ps)
     ps.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     ps.set_defaults(func=_cmd_sample)
 
@@ -254,13 +264,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="pad the volume with one voxel of 'outside' so a surface cut by the volume's "
         "box closes there (otherwise the mesh has boundary edges along the box)",
     )
-    pm.add_argument(
-        "--inside",
-        choices=("auto", "below", "above"),
-        default="auto",
-        help="which side of the level is the solid, for outward normals: 'below' (distance "
-        "fields), 'above' (CT), or 'auto' (from the volume's border; default)",
-    )
+    add_inside_arg(pm)
     pm.add_argument(
         "-o", "--output", required=True, metavar="OUT", help="output mesh: .ply .obj .stl .off"
     )
@@ -489,6 +493,7 @@ def _cmd_sample(args) -> int:
             mode=args.mode,
             weights=args.weights,
             progress=progress,
+            inside=args.inside,
             **options,
         )
     finally:

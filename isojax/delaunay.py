@@ -44,9 +44,9 @@ from scipy.spatial import cKDTree
 from . import _frame
 from . import _kernels as K
 from ._rdt import facets as _facets
-from ._validate import check_surface, ram_bytes
+from ._validate import check_inside, check_surface, ram_bytes
 from .poisson import PoissonDisk
-from .surface import Isosurface
+from .surface import Isosurface, border_inside
 from .volume import Volume
 
 __all__ = ["restricted_delaunay", "close_surface", "inside_of"]
@@ -138,7 +138,7 @@ def _reach(pd: PoissonDisk) -> tuple[np.ndarray, bool]:
 
 
 def restricted_delaunay(
-    pd: PoissonDisk, surf: Isosurface, *, inside: str = "below"
+    pd: PoissonDisk, surf: Isosurface, *, inside: str = "auto"
 ) -> trimesh.Trimesh:
     """Mesh Poisson-disk samples by the restricted Delaunay triangulation.
 
@@ -150,10 +150,12 @@ def restricted_delaunay(
     surf : Isosurface
         The surface the samples lie on; its trilinear interpolant decides which
         dual Voronoi edges cross it.
-    inside : {"below", "above"}
+    inside : {"auto", "below", "above"}
         Which side is inside: ``"below"`` (``F < level``, signed distances) or
         ``"above"`` (``F > level``, e.g. bone in CT). Faces are oriented with
-        outward normals. :func:`inside_of` guesses it from a volume's border.
+        outward normals (counter-clockwise seen from outside). ``"auto"``
+        (default, as the CLI): :func:`inside_of`'s guess from the volume's
+        border, stored by :func:`isojax.isosurface` as ``surf.inside``.
 
     Returns
     -------
@@ -177,7 +179,7 @@ def restricted_delaunay(
     if not isinstance(pd, PoissonDisk):
         raise TypeError(f"expected a PoissonDisk from isojax.poisson_disk, got {type(pd).__name__}")
     check_surface(surf)
-    sign = _sign(inside)
+    sign = _sign(check_inside(inside, surf))
     pts = _frame.from_world(_frame.of(surf), pd.points)  # scanner -> the cells' frame
     n = pts.shape[0]
     if n < 3:
@@ -267,11 +269,7 @@ def inside_of(vol: Volume, level) -> str:
     """
     if not isinstance(vol, Volume):
         raise TypeError(f"expected an isojax.Volume, got {type(vol).__name__}")
-    v = vol.values
-    border = np.concatenate(
-        [np.ravel(x) for x in (v[0], v[-1], v[:, 0], v[:, -1], v[:, :, 0], v[:, :, -1])]
-    )
-    return "above" if np.mean(border < float(level)) >= 0.5 else "below"
+    return border_inside(vol.values, level)  # what isosurface() stores as surf.inside
 
 
 def close_surface(vol: Volume, level, *, inside: str | None = None, width: int = 1) -> Volume:

@@ -33,6 +33,7 @@ from ._streams import Salt, numpy_rng, seeds_from_key
 from ._validate import (
     check_density,
     check_density_values,
+    check_inside,
     check_key,
     check_n,
     check_options,
@@ -249,12 +250,25 @@ def sample_with_normals(
     tiles: int = DEFAULT_TILES,
     batch_size: int = 1 << 20,
     progress: Callable[[int], None] | None = None,
+    inside: str = "auto",
 ):
-    """Like :func:`sample`, also returning unit normals ``(n, 3)`` (gradient direction)."""
+    """Like :func:`sample`, also returning unit normals ``(n, 3)``, pointing outward.
+
+    Outward is away from the ``inside`` side, as the faces of
+    :func:`isojax.restricted_delaunay` with the same ``inside``: ``"below"``
+    (``F < level`` inside, signed distances) gives the gradient direction
+    ``grad F / |grad F|``, ``"above"`` (CT: the solid is bright) its opposite,
+    and ``"auto"`` (default) takes the guess from the volume's border
+    (``surf.inside``, :func:`isojax.inside_of`).
+    """
+    check_surface(surf)
+    side = check_inside(inside, surf)
     frame = _frame.of(surf)
     density = _frame.world_fn(frame, density)  # user functions see scanner points
     opts = _options(density, mode, weights, regions, tiles, batch_size)
     pts, nrm, info = _sample(key, surf, n, opts, normals=True, progress=progress)
+    if side == "above":  # the gradient points into the solid
+        nrm = -nrm
     return _frame.to_world(frame, pts), _frame.rotate(frame, nrm), info
 
 

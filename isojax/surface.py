@@ -55,6 +55,9 @@ class Isosurface:
     level_shift : float (static), how far ``level`` was moved off the data values
     frame : tuple or None (static), the volume's orientation (``isojax._frame``):
         cells are stored axis-aligned, results are mapped to scanner coordinates
+    inside : "below", "above" or None (static), which side of the level the
+        volume's border suggests is inside (:func:`border_inside`); what
+        ``inside="auto"`` means for meshes and normals (None: no guess, traced)
     """
 
     origin: jax.Array
@@ -66,6 +69,7 @@ class Isosurface:
     scale: float = dataclasses.field(default=1.0, metadata=dict(static=True))
     level_shift: float = dataclasses.field(default=0.0, metadata=dict(static=True))
     frame: tuple | None = dataclasses.field(default=None, metadata=dict(static=True))
+    inside: str | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     @property
     def num_slots(self) -> int:
@@ -160,6 +164,16 @@ def _pad(arr: np.ndarray, capacity: int, fill=0):
     return out
 
 
+def border_inside(values, level) -> str:
+    """``"above"`` if most samples on the volume's border are below ``level`` (an object
+    brighter than its background, e.g. CT), else ``"below"`` (e.g. signed distances)."""
+    v = values
+    border = np.concatenate(
+        [np.ravel(x) for x in (v[0], v[-1], v[:, 0], v[:, -1], v[:, :, 0], v[:, :, -1])]
+    )
+    return "above" if np.mean(border < float(level)) >= 0.5 else "below"
+
+
 def _is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
@@ -240,6 +254,7 @@ def isosurface(vol: Volume, level, *, capacity: int | None = None) -> Isosurface
         scale=vol.scale,
         level_shift=shift,
         frame=vol.frame,
+        inside=border_inside(values, c),
     )
     return surf if capacity is None else padded(surf, capacity)
 

@@ -25,7 +25,8 @@ def test_points_lie_on_the_surface_in_the_cell(corners, spacing, seed):
                 vals[dx, dy, dz] = corners[dx + 2 * dy + 4 * dz]
     h = np.asarray(spacing)
     surf = isojax.isosurface(isojax.Volume(vals, spacing=h), 0.0)
-    pts, nrm, info = isojax.sample_with_normals(jax.random.key(seed), surf, 300)
+    # inside="below": the normal is then the gradient's direction
+    pts, nrm, info = isojax.sample_with_normals(jax.random.key(seed), surf, 300, inside="below")
     local = pts / h
     assert np.all((local >= -1e-6) & (local <= 1 + 1e-6))
     scale = np.abs(vals).max()
