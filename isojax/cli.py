@@ -14,6 +14,7 @@
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
                   -o OUT.(ply|obj|stl|off) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json] [-o OUT.json]
+    isojax info   VOLUME [--level C] [--series UID] [--spacing SX SY SZ]
     isojax examples
 
 ``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
@@ -41,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_open
+from ._clitools import describe, parse_radius, world_radius
 
 __all__ = ["main"]
 
@@ -48,10 +50,6 @@ PROG = "isojax"
 OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
 MESH_FORMATS = (".ply", ".obj", ".stl", ".off")
 MESH_GRADE = 0.15
-#: Fewer expected samples than this: the radius is taken for a unit mistake.
-MIN_SAMPLES = 20
-#: The sample count that the error for an oversized radius suggests a radius for.
-SUGGEST_SAMPLES = 10_000
 PROGRESS_MIN_POINTS = 1_000_000
 DEFAULT_AREA_N = 1_000_000
 
@@ -69,29 +67,6 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.print_usage(sys.stderr)
         self.exit(2, f"{PROG}: error: {message}\n")
-
-
-class Radius(float):
-    """A ``-r`` value: a float, with ``world`` true for a number given with ``mm``."""
-
-    world: bool = False
-
-
-def _radius(text: str) -> Radius:
-    """``-r 0.01`` (normalised unit) or ``-r 2mm`` (world units, the volume's mm)."""
-    t = text.strip().lower()
-    world = t.endswith("mm")
-    num = t[:-2].strip() if world else t
-    try:
-        x = float(num)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a number (normalised unit, longest box edge = 1) or a number with "
-            f"'mm' (world units, e.g. 2mm), got {text!r}"
-        ) from None
-    r = Radius(x)
-    r.world = world
-    return r
 
 
 def _count(text: str) -> int:
@@ -215,7 +190,7 @@ def _build_parser() -> argparse.ArgumentParser:
     size.add_argument(
         "-r",
         "--radius",
-        type=_radius,
+        type=parse_radius,
         metavar="R",
         help="disk radius: a number in the normalised unit (the volume's longest box edge = "
         "1), or with 'mm' in world units (e.g. -r 2mm)",
@@ -242,7 +217,7 @@ def _build_parser() -> argparse.ArgumentParser:
     pm.add_argument(
         "-r",
         "--radius",
-        type=_radius,
+        type=parse_radius,
         required=True,
         metavar="R",
         help="disk radius: a number in the normalised unit (the loaded volume's longest box "
@@ -305,6 +280,12 @@ def _build_parser() -> argparse.ArgumentParser:
         help="also write the statistics as JSON to this file (complete or not at all)",
     )
     pq.set_defaults(func=_cmd_quality)
+
+    pi = sub.add_parser(
+        "info", help="a volume's geometry, value histogram, suggested levels and radii"
+    )
+    add_volume_args(pi)  # --level: the level for the radii (default: Otsu's)
+    pi.set_defaults(func=_cmd_info)
 
     pe = sub.add_parser("examples", help="list the built-in example volumes")
     pe.set_defaults(func=_cmd_examples)
@@ -546,7 +527,7 @@ def _cmd_poisson(args) -> int:
     key = jax.random.key(args.seed)
     adaptive = r_world = None
     if args.radius is not None:
-        r_world = _world_radius(args.radius, vol, surf)
+        r_world = world_radius(args.radius, vol, surf)
     if args.adaptive:
         if args.radius is None:
             raise CLIError("--adaptive needs a base radius -r (not --count)")
@@ -606,7 +587,7 @@ def _cmd_mesh(args) -> int:
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
-    r_world = _world_radius(args.radius, vol, surf)  # of the loaded volume: --close keeps it
+    r_world = world_radius(args.radius, vol, surf)  # of the loaded volume: --close keeps it
     if args.close:
         vol = isojax.close_surface(vol, level, inside=inside)
         surf = isojax.isosurface(vol, level)
@@ -651,32 +632,22 @@ def _cmd_mesh(args) -> int:
     return 0
 
 
-def _world_radius(radius: Radius, vol, surf) -> float:
-    """``-r`` in world units; an oversized one (too few samples) is refused, naming the
-    unit and the radius that gives about :data:`SUGGEST_SAMPLES` samples."""
+def _cmd_info(args) -> int:
     import jax
 
     import isojax
 
-    r = float(radius)
-    if not (math.isfinite(r) and r > 0):
-        raise CLIError(f"-r: the radius must be a positive finite number, got {radius}")
-    r_world = r if radius.world else r * vol.scale
-    if radius.world:
-        given = f"-r {r:g}mm (world units)"
-    else:
-        given = f"-r {r:g} (normalised unit: 1 = the volume's longest box edge, {vol.scale:g} mm)"
-    key = jax.random.key(0)
-    expect = isojax.expected_count(key, surf, r_world / surf.scale)
-    if expect < MIN_SAMPLES:
-        best = isojax.radius_for_count(key, surf, SUGGEST_SAMPLES) * surf.scale
-        raise CLIError(
-            f"{given} is too large for this surface: it would give about {expect:.2g} "
-            f"samples (at least {MIN_SAMPLES} needed). For about {SUGGEST_SAMPLES:,} "
-            f"samples use -r {best:.3g}mm (world units) or -r {best / vol.scale:.3g} "
-            "(normalised unit)"
-        )
-    return r_world
+    _check_seed(args.seed)
+    vol = isojax.load(args.volume, spacing=args.spacing, series=args.series)
+    if not isinstance(vol, isojax.Volume):
+        raise CLIError(f"{args.volume} is a chunked (zarr) volume; info reads volumes in memory")
+    if args.level is not None and not math.isfinite(args.level):
+        raise CLIError(f"--level must be a finite number, got {args.level}")
+    level = args.level
+    if level is None and _is_example(args.volume):
+        level = isojax.examples.default_level(args.volume)
+    print(describe(vol, str(args.volume), jax.random.key(args.seed), level=level))
+    return 0
 
 
 def _load_mesh(path: str):
