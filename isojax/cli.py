@@ -43,12 +43,13 @@ import numpy as np
 
 from ._atomic import atomic_open
 from ._clitools import describe, parse_radius, world_radius
+from ._formats import write_mesh, write_vtp
 
 __all__ = ["main"]
 
 PROG = "isojax"
-OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
-MESH_FORMATS = (".ply", ".obj", ".stl", ".off")
+OUTPUT_FORMATS = (".npz", ".ply", ".xyz", ".vtp")
+MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".vtp", ".vtk", ".vtu", ".msh", ".inp")
 MESH_GRADE = 0.15
 PROGRESS_MIN_POINTS = 1_000_000
 DEFAULT_AREA_N = 1_000_000
@@ -165,7 +166,7 @@ def _build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="OUT",
         help="output file: .npz (points, normals, level), .ply (binary point cloud with "
-        "normals) or .xyz (text 'x y z nx ny nz')",
+        "normals), .xyz (text 'x y z nx ny nz') or .vtp (VTK points, Normals)",
     )
     add_inside_arg(ps)
     ps.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -205,7 +206,7 @@ def _build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="OUT",
         help="output file: .npz (points, radii, level, radius), .ply (binary, x y z radius) "
-        "or .xyz (text 'x y z radius')",
+        ", .xyz (text 'x y z radius') or .vtp (VTK points, radius)",
     )
     pp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pp.set_defaults(func=_cmd_poisson)
@@ -241,7 +242,11 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     add_inside_arg(pm)
     pm.add_argument(
-        "-o", "--output", required=True, metavar="OUT", help="output mesh: .ply .obj .stl .off"
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT",
+        help="output mesh: .ply .obj .stl .off .vtp, or through meshio .vtk .vtu .msh .inp",
     )
     pm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pm.set_defaults(func=_cmd_mesh)
@@ -421,6 +426,8 @@ def _write(path: str, fmt: str, points, normals, level: float) -> None:
             np.savez(f, points=points, normals=normals, level=np.float64(level))
     elif fmt == ".ply":
         write_ply(path, points, normals)
+    elif fmt == ".vtp":
+        write_vtp(path, points, Normals=normals)
     else:
         with atomic_open(path) as f:
             np.savetxt(f, np.concatenate([points, normals], axis=1), fmt="%.7g")
@@ -560,6 +567,8 @@ def _cmd_poisson(args) -> int:
             )
     elif fmt == ".ply":
         write_ply(args.output, points, radius=radii)
+    elif fmt == ".vtp":
+        write_vtp(args.output, pd.points, radius=pd.radii)
     else:
         with atomic_open(args.output) as f:
             np.savetxt(f, np.concatenate([points, radii[:, None]], axis=1), fmt="%.9g")
@@ -583,7 +592,7 @@ def _cmd_mesh(args) -> int:
 
     import isojax
 
-    fmt = _output_format(args.output, MESH_FORMATS, "mesh")  # before any work
+    _output_format(args.output, MESH_FORMATS, "mesh")  # before any work
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
@@ -611,8 +620,7 @@ def _cmd_mesh(args) -> int:
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
     mesh = isojax.restricted_delaunay(pd, surf, inside=inside)
-    with atomic_open(args.output) as f:
-        mesh.export(file_obj=f, file_type=fmt[1:])
+    write_mesh(args.output, mesh)  # complete or absent (isojax._atomic)
     md = mesh.metadata
     tq = isojax.triangle_quality(mesh.vertices, mesh.faces)
     print(
@@ -752,9 +760,9 @@ def main(argv=None) -> int:
     isojax.keep_freed_memory()  # our own process: trade resident memory for speed
     try:
         return args.func(args)
-    except (CLIError, ValueError, TypeError, OSError) as e:
+    except (CLIError, ValueError, TypeError, OSError, ImportError) as e:
         # ValueError covers isojax.EmptySurfaceError; OSError covers FileNotFoundError
-        # and unwritable outputs
+        # and unwritable outputs; ImportError a missing extra (dicom, mesh), named
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
