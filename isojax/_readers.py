@@ -650,6 +650,10 @@ def _load_tiff(path: Path):
     return _zyx_to_xyz(arr, path), 1.0, 0.0
 
 
+def _has_tiff(path: Path) -> bool:
+    return any(p.is_file() and p.suffix.lower() in _TIFF_SUFFIXES for p in path.iterdir())
+
+
 def _load_tiff_dir(path: Path):
     files = sorted(
         (p for p in path.iterdir() if p.is_file() and p.suffix.lower() in _TIFF_SUFFIXES),

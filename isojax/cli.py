@@ -5,8 +5,8 @@
 
     isojax sample VOLUME [--level C] -n N [--seed S] [--density EXPR]
                   [--mode iid|stratified] [--weights continuous|step]
-                  [--regions bbox|tiles|face] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz)
-                  [--quiet]
+                  [--regions bbox|tiles|face] [--spacing SX SY SZ] [--inside auto|below|above]
+                  -o OUT.(npz|ply|xyz) [--quiet]
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
     isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
                   [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
@@ -15,10 +15,14 @@
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
                   -o OUT.(ply|obj|stl|off) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json] [-o OUT.json]
+    isojax info   VOLUME [--level C] [--series UID] [--spacing SX SY SZ]
     isojax examples
 
 ``VOLUME`` is any file :func:`isojax.load` reads or the name of a built-in
-example (then ``--level`` defaults to the example's isovalue). User errors are
+example (then ``--level`` defaults to the example's isovalue). ``-r R`` is in the
+normalised unit (the loaded volume's longest box edge = 1, also with
+``--close``), ``-r 2mm`` in world units; a radius that would give fewer than 20
+samples is refused with a suggestion. User errors are
 reported as ``isojax: error: <message>`` on stderr with exit code 2.
 
 Every output is written to a temporary file in the output's folder and renamed
@@ -39,12 +43,14 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_open
+from ._clitools import Progress, describe, parse_radius, world_radius
+from ._formats import write_mesh, write_vtp
 
 __all__ = ["main"]
 
 PROG = "isojax"
-OUTPUT_FORMATS = (".npz", ".ply", ".xyz")
-MESH_FORMATS = (".ply", ".obj", ".stl", ".off")
+OUTPUT_FORMATS = (".npz", ".ply", ".xyz", ".vtp")
+MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".vtp", ".vtk", ".vtu", ".msh", ".inp")
 MESH_GRADE = 0.15
 PROGRESS_MIN_POINTS = 1_000_000
 DEFAULT_AREA_N = 1_000_000
@@ -93,8 +99,15 @@ def _build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "volume",
             metavar="VOLUME",
-            help="a volume file (.npy .npz .nrrd .nhdr .nii .nii.gz .tif .tiff, or a directory "
-            "of TIFF slices) or the name of a built-in example (see 'isojax examples')",
+            help="a volume file (.npy .npz .nrrd .nhdr .nii .nii.gz .tif .tiff .dcm, or a "
+            "directory of TIFF slices or DICOM files) or the name of a built-in example (see "
+            "'isojax examples')",
+        )
+        p.add_argument(
+            "--series",
+            default=None,
+            metavar="UID",
+            help="DICOM: the SeriesInstanceUID to read from a folder with several series",
         )
         p.add_argument(
             "--level",
@@ -112,6 +125,15 @@ def _build_parser() -> argparse.ArgumentParser:
             help="voxel size along x, y, z (replaces the file's spacing)",
         )
         p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+
+    def add_inside_arg(p):
+        p.add_argument(
+            "--inside",
+            choices=("auto", "below", "above"),
+            default="auto",
+            help="which side of the level is the solid, for outward normals: 'below' "
+            "(distance fields), 'above' (CT), or 'auto' (from the volume's border; default)",
+        )
 
     def add_adaptive_args(p):
         p.add_argument(
@@ -145,8 +167,9 @@ def _build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="OUT",
         help="output file: .npz (points, normals, level), .ply (binary point cloud with "
-        "normals) or .xyz (text 'x y z nx ny nz')",
+        "normals), .xyz (text 'x y z nx ny nz') or .vtp (VTK points, Normals)",
     )
+    add_inside_arg(ps)
     ps.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     ps.set_defaults(func=_cmd_sample)
 
@@ -169,9 +192,10 @@ def _build_parser() -> argparse.ArgumentParser:
     size.add_argument(
         "-r",
         "--radius",
-        type=float,
+        type=parse_radius,
         metavar="R",
-        help="disk radius in the normalised unit (the volume's longest box edge = 1)",
+        help="disk radius: a number in the normalised unit (the volume's longest box edge = "
+        "1), or with 'mm' in world units (e.g. -r 2mm)",
     )
     size.add_argument(
         "--count", type=_count, metavar="N", help="search the radius that gives N points (1 %%)"
@@ -183,7 +207,7 @@ def _build_parser() -> argparse.ArgumentParser:
         required=True,
         metavar="OUT",
         help="output file: .npz (points, radii, level, radius), .ply (binary, x y z radius) "
-        "or .xyz (text 'x y z radius')",
+        ", .xyz (text 'x y z radius') or .vtp (VTK points, radius)",
     )
     pp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pp.set_defaults(func=_cmd_poisson)
@@ -195,11 +219,12 @@ def _build_parser() -> argparse.ArgumentParser:
     pm.add_argument(
         "-r",
         "--radius",
-        type=float,
+        type=parse_radius,
         required=True,
         metavar="R",
-        help="disk radius in the normalised unit (the volume's longest box edge = 1); "
-        "edges come out in [R, 2R]",
+        help="disk radius: a number in the normalised unit (the loaded volume's longest box "
+        "edge = 1, also with --close), or with 'mm' in world units (e.g. -r 2mm); edges come "
+        "out in [R, 2R]",
     )
     add_adaptive_args(pm)
     pm.add_argument(
@@ -216,6 +241,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="pad the volume with one voxel of 'outside' so a surface cut by the volume's "
         "box closes there (otherwise the mesh has boundary edges along the box)",
     )
+    add_inside_arg(pm)
     pm.add_argument(
         "--min-size",
         type=int,
@@ -231,14 +257,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "fails (fewer holes and non-manifold edges; not yet certified on noisy CT)",
     )
     pm.add_argument(
-        "--inside",
-        choices=("auto", "below", "above"),
-        default="auto",
-        help="which side of the level is the solid, for outward normals: 'below' (distance "
-        "fields), 'above' (CT), or 'auto' (from the volume's border; default)",
-    )
-    pm.add_argument(
-        "-o", "--output", required=True, metavar="OUT", help="output mesh: .ply .obj .stl .off"
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT",
+        help="output mesh: .ply .obj .stl .off .vtp, or through meshio .vtk .vtu .msh .inp",
     )
     pm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pm.set_defaults(func=_cmd_mesh)
@@ -277,6 +300,12 @@ def _build_parser() -> argparse.ArgumentParser:
         help="also write the statistics as JSON to this file (complete or not at all)",
     )
     pq.set_defaults(func=_cmd_quality)
+
+    pi = sub.add_parser(
+        "info", help="a volume's geometry, value histogram, suggested levels and radii"
+    )
+    add_volume_args(pi)  # --level: the level for the radii (default: Otsu's)
+    pi.set_defaults(func=_cmd_info)
 
     pe = sub.add_parser("examples", help="list the built-in example volumes")
     pe.set_defaults(func=_cmd_examples)
@@ -317,7 +346,7 @@ def _load_surface(args):
         level = args.level
     if not math.isfinite(level):
         raise CLIError(f"--level must be a finite number, got {level}")
-    vol = isojax.load(args.volume, spacing=args.spacing)
+    vol = isojax.load(args.volume, spacing=args.spacing, series=getattr(args, "series", None))
     if not isinstance(vol, isojax.Volume):  # a zarr store: chunked, possibly larger than memory
         raise CLIError(
             f"{args.volume} is a chunked (zarr) volume; the command line works on volumes in "
@@ -412,28 +441,11 @@ def _write(path: str, fmt: str, points, normals, level: float) -> None:
             np.savez(f, points=points, normals=normals, level=np.float64(level))
     elif fmt == ".ply":
         write_ply(path, points, normals)
+    elif fmt == ".vtp":
+        write_vtp(path, points, Normals=normals)
     else:
         with atomic_open(path) as f:
             np.savetxt(f, np.concatenate([points, normals], axis=1), fmt="%.7g")
-
-
-class _Progress:
-    """A tqdm bar fed with the cumulative point count."""
-
-    def __init__(self, total: int | None):
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=total, unit="pt", unit_scale=True, file=sys.stderr)
-        self.done = 0
-
-    def __call__(self, got: int) -> None:
-        got = int(got)
-        if got > self.done:
-            self.bar.update(got - self.done)
-            self.done = got
-
-    def close(self) -> None:
-        self.bar.close()
 
 
 # --------------------------------------------------------------------------- commands
@@ -453,7 +465,7 @@ def _cmd_sample(args) -> int:
 
     progress = None
     if args.n >= PROGRESS_MIN_POINTS and not args.quiet:
-        progress = _Progress(args.n)
+        progress = Progress(args.n)
     t0 = time.perf_counter()
     try:
         options = {} if args.regions is None else {"regions": args.regions}
@@ -465,6 +477,7 @@ def _cmd_sample(args) -> int:
             mode=args.mode,
             weights=args.weights,
             progress=progress,
+            inside=args.inside,
             **options,
         )
     finally:
@@ -515,17 +528,19 @@ def _cmd_poisson(args) -> int:
         _check_n(args.count, "--count")
     vol, surf, level = _load_surface(args)
     key = jax.random.key(args.seed)
-    adaptive = None
+    adaptive = r_world = None
+    if args.radius is not None:
+        r_world = world_radius(args.radius, vol, surf)
     if args.adaptive:
         if args.radius is None:
             raise CLIError("--adaptive needs a base radius -r (not --count)")
-        adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam)
-    progress = None if args.quiet else _Progress(args.count)
+        adaptive = isojax.curvature_radius(vol, surf, r_world / surf.scale, args.lam)
+    progress = None if args.quiet else Progress(args.count)
     try:
         pd, info = isojax.poisson_disk(
             key,
             surf,
-            args.radius,
+            radius_world=r_world,
             count=args.count,
             adaptive=adaptive,
             lam=args.lam,
@@ -544,9 +559,12 @@ def _cmd_poisson(args) -> int:
                 radii=pd.radii,
                 level=np.float64(level),
                 radius=np.float64(info.radius),
+                radius_world=np.float64(pd.radius_world),
             )
     elif fmt == ".ply":
         write_ply(args.output, points, radius=radii)
+    elif fmt == ".vtp":
+        write_vtp(args.output, pd.points, radius=pd.radii)
     else:
         with atomic_open(args.output) as f:
             np.savetxt(f, np.concatenate([points, radii[:, None]], axis=1), fmt="%.9g")
@@ -570,10 +588,11 @@ def _cmd_mesh(args) -> int:
 
     import isojax
 
-    fmt = _output_format(args.output, MESH_FORMATS, "mesh")  # before any work
+    _output_format(args.output, MESH_FORMATS, "mesh")  # before any work
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
+    r_world = world_radius(args.radius, vol, surf)  # of the loaded volume: --close keeps it
     if args.min_size < 0:
         raise CLIError(f"--min-size must be >= 0 voxels, got {args.min_size}")
     if args.min_size > 1:
@@ -588,13 +607,14 @@ def _cmd_mesh(args) -> int:
         surf = isojax.isosurface(vol, level)
     adaptive = None
     if args.adaptive:
-        adaptive = isojax.curvature_radius(vol, surf, args.radius, args.lam, grade=args.grade)
-    progress = None if args.quiet else _Progress(None)
+        r = r_world / surf.scale
+        adaptive = isojax.curvature_radius(vol, surf, r, args.lam, grade=args.grade)
+    progress = None if args.quiet else Progress(None)
     try:
         pd, info = isojax.poisson_disk(
             jax.random.key(args.seed),
             surf,
-            args.radius,
+            radius_world=r_world,
             adaptive=adaptive,
             lam=args.lam,
             progress=progress,
@@ -605,8 +625,7 @@ def _cmd_mesh(args) -> int:
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
     mesh = isojax.restricted_delaunay(pd, surf, inside=inside, refine=args.refine)
-    with atomic_open(args.output) as f:
-        mesh.export(file_obj=f, file_type=fmt[1:])
+    write_mesh(args.output, mesh)  # complete or absent (isojax._atomic)
     md = mesh.metadata
     tq = isojax.triangle_quality(mesh.vertices, mesh.faces)
     print(
@@ -630,6 +649,24 @@ def _cmd_mesh(args) -> int:
     print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
     if md["box_boundary_edges"] and not args.close:
         print("the surface is cut by the volume's box; --close closes it there")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    import jax
+
+    import isojax
+
+    _check_seed(args.seed)
+    vol = isojax.load(args.volume, spacing=args.spacing, series=args.series)
+    if not isinstance(vol, isojax.Volume):
+        raise CLIError(f"{args.volume} is a chunked (zarr) volume; info reads volumes in memory")
+    if args.level is not None and not math.isfinite(args.level):
+        raise CLIError(f"--level must be a finite number, got {args.level}")
+    level = args.level
+    if level is None and _is_example(args.volume):
+        level = isojax.examples.default_level(args.volume)
+    print(describe(vol, str(args.volume), jax.random.key(args.seed), level=level))
     return 0
 
 
@@ -735,9 +772,9 @@ def main(argv=None) -> int:
     isojax.keep_freed_memory()  # our own process: trade resident memory for speed
     try:
         return args.func(args)
-    except (CLIError, ValueError, TypeError, OSError) as e:
+    except (CLIError, ValueError, TypeError, OSError, ImportError) as e:
         # ValueError covers isojax.EmptySurfaceError; OSError covers FileNotFoundError
-        # and unwritable outputs
+        # and unwritable outputs; ImportError a missing extra (dicom, mesh), named
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

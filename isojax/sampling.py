@@ -33,6 +33,7 @@ from ._streams import Salt, numpy_rng, seeds_from_key
 from ._validate import (
     check_density,
     check_density_values,
+    check_inside,
     check_key,
     check_n,
     check_options,
@@ -244,21 +245,37 @@ def _options(
     return SampleOptions(TableOptions(weights, regions, tiles), density, mode, batch_size)
 
 
-def sample_with_normals(key: jax.Array, surf: Isosurface, n: int, *, progress=None, **options):
-    """Like :func:`sample` (the same keyword options), also returning unit normals
-    ``(n, 3)`` (the gradient direction, toward larger values):
-    ``points, normals, info``."""
-    unknown = set(options) - {"density", "mode", "weights", "regions", "tiles", "batch_size"}
-    if unknown:
-        raise TypeError(
-            f"sample_with_normals() got unexpected keyword arguments {sorted(unknown)}; it "
-            "takes the options of isojax.sample"
-        )
+def sample_with_normals(
+    key: jax.Array,
+    surf: Isosurface,
+    n: int,
+    *,
+    density: Callable | None = None,
+    mode: str = "iid",
+    weights: str = "continuous",
+    regions: str = DEFAULT_REGIONS,
+    tiles: int = DEFAULT_TILES,
+    batch_size: int = 1 << 20,
+    progress: Callable[[int], None] | None = None,
+    inside: str = "auto",
+):
+    """Like :func:`sample`, also returning unit normals ``(n, 3)``, pointing outward.
+
+    Outward is away from the ``inside`` side, as the faces of
+    :func:`isojax.restricted_delaunay` with the same ``inside``: ``"below"``
+    (``F < level`` inside, signed distances) gives the gradient direction
+    ``grad F / |grad F|``, ``"above"`` (CT: the solid is bright) its opposite,
+    and ``"auto"`` (default) takes the guess from the volume's border
+    (``surf.inside``, :func:`isojax.inside_of`).
+    """
+    check_surface(surf)
+    side = check_inside(inside, surf)
     frame = _frame.of(surf)
-    # user functions see scanner points
-    density = _frame.world_fn(frame, options.pop("density", None))
-    opts = _options(density, **options)
+    density = _frame.world_fn(frame, density)  # user functions see scanner points
+    opts = _options(density, mode, weights, regions, tiles, batch_size)
     pts, nrm, info = _sample(key, surf, n, opts, normals=True, progress=progress)
+    if side == "above":  # the gradient points into the solid
+        nrm = -nrm
     return _frame.to_world(frame, pts), _frame.rotate(frame, nrm), info
 
 
