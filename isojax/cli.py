@@ -95,6 +95,11 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
+    def add_spacing_arg(p, text):
+        p.add_argument(
+            "--spacing", type=float, nargs=3, default=None, metavar=("SX", "SY", "SZ"), help=text
+        )
+
     def add_volume_args(p):
         p.add_argument(
             "volume",
@@ -116,14 +121,7 @@ def _build_parser() -> argparse.ArgumentParser:
             metavar="C",
             help="isovalue (required for files; defaults to the example's level)",
         )
-        p.add_argument(
-            "--spacing",
-            type=float,
-            nargs=3,
-            default=None,
-            metavar=("SX", "SY", "SZ"),
-            help="voxel size along x, y, z (replaces the file's spacing)",
-        )
+        add_spacing_arg(p, "voxel size along x, y, z (replaces the file's spacing)")
         p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
 
     def add_inside_arg(p):
@@ -280,14 +278,7 @@ def _build_parser() -> argparse.ArgumentParser:
     pq.add_argument(
         "--level", type=float, default=None, metavar="C", help="isovalue of the reference"
     )
-    pq.add_argument(
-        "--spacing",
-        type=float,
-        nargs=3,
-        default=None,
-        metavar=("SX", "SY", "SZ"),
-        help="voxel size of the reference volume (replaces the file's spacing)",
-    )
+    add_spacing_arg(pq, "voxel size of the reference volume (replaces the file's spacing)")
     pq.add_argument(
         "--refine", type=int, default=4, metavar="K", help="reference refinement (default 4)"
     )
@@ -535,20 +526,7 @@ def _cmd_poisson(args) -> int:
         if args.radius is None:
             raise CLIError("--adaptive needs a base radius -r (not --count)")
         adaptive = isojax.curvature_radius(vol, surf, r_world / surf.scale, args.lam)
-    progress = None if args.quiet else Progress(args.count)
-    try:
-        pd, info = isojax.poisson_disk(
-            key,
-            surf,
-            radius_world=r_world,
-            count=args.count,
-            adaptive=adaptive,
-            lam=args.lam,
-            progress=progress,
-        )
-    finally:
-        if progress is not None:
-            progress.close()
+    pd, info = _poisson_disk(args, key, surf, r_world, adaptive, count=args.count)
     points = np.asarray(pd.points, np.float32)
     radii = np.asarray(pd.radii, np.float32)
     if fmt == ".npz":
@@ -583,6 +561,26 @@ def _cmd_poisson(args) -> int:
     return 0
 
 
+def _poisson_disk(args, key, surf, r_world, adaptive, count=None):
+    """isojax.poisson_disk with the CLI's progress bar (closed on any exit)."""
+    import isojax
+
+    progress = None if args.quiet else Progress(count)
+    try:
+        return isojax.poisson_disk(
+            key,
+            surf,
+            radius_world=r_world,
+            count=count,
+            adaptive=adaptive,
+            lam=args.lam,
+            progress=progress,
+        )
+    finally:
+        if progress is not None:
+            progress.close()
+
+
 def _cmd_mesh(args) -> int:
     import jax
 
@@ -609,19 +607,7 @@ def _cmd_mesh(args) -> int:
     if args.adaptive:
         r = r_world / surf.scale
         adaptive = isojax.curvature_radius(vol, surf, r, args.lam, grade=args.grade)
-    progress = None if args.quiet else Progress(None)
-    try:
-        pd, info = isojax.poisson_disk(
-            jax.random.key(args.seed),
-            surf,
-            radius_world=r_world,
-            adaptive=adaptive,
-            lam=args.lam,
-            progress=progress,
-        )
-    finally:
-        if progress is not None:
-            progress.close()
+    pd, info = _poisson_disk(args, jax.random.key(args.seed), surf, r_world, adaptive)
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
     mesh = isojax.restricted_delaunay(pd, surf, inside=inside, refine=args.refine)
