@@ -200,7 +200,8 @@ def restricted_delaunay(
     if not isinstance(pd, PoissonDisk):
         raise TypeError(f"expected a PoissonDisk from isojax.poisson_disk, got {type(pd).__name__}")
     check_surface(surf)
-    sign = _sign(check_inside(inside, surf))
+    inside = check_inside(inside, surf)  # "auto" -> the side stored by isosurface()
+    sign = _sign(inside)
     pts = _frame.from_world(_frame.of(surf), pd.points)  # scanner -> the cells' frame
     n = pts.shape[0]
     if n < 3:
