@@ -234,14 +234,7 @@ def build_table(corners, origin, size, level, valid, opts: TableOptions) -> Regi
     )
 
 
-def _options(
-    density=None,
-    mode="iid",
-    weights="continuous",
-    regions=DEFAULT_REGIONS,
-    tiles=DEFAULT_TILES,
-    batch_size=1 << 20,
-) -> SampleOptions:
+def _options(density, mode, weights, regions, tiles, batch_size) -> SampleOptions:
     return SampleOptions(TableOptions(weights, regions, tiles), density, mode, batch_size)
 
 
