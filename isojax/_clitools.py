@@ -1,5 +1,6 @@
 """Command-line helpers for scans: radii with a unit (``-r 2mm``), the check for an
-oversized radius, and the report of ``isojax info VOLUME``.
+oversized radius, the output's coordinate system (``--space``), and the report of
+``isojax info VOLUME``.
 
 Nothing here prints: :mod:`isojax.cli` prints what these functions return, and
 reports their ``ValueError`` as ``isojax: error: ...``.
@@ -13,7 +14,7 @@ import sys
 
 import numpy as np
 
-__all__ = ["parse_radius", "world_radius", "describe", "INFO_RADII"]
+__all__ = ["parse_radius", "world_radius", "output_space", "to_space", "describe", "INFO_RADII"]
 
 #: Fewer expected samples than this: the radius is taken for a unit mistake.
 MIN_SAMPLES = 20
@@ -42,6 +43,41 @@ def parse_radius(text: str) -> Radius:
     r = Radius(x)
     r.world = world
     return r
+
+
+def output_space(volume, space: str | None):
+    """``(name, factors)``: the output's coordinate system (``"RAS"``, ``"LPS"`` or
+    None when unknown) and the per-axis factors taking the volume's coordinates
+    there (None: unchanged). ``space`` is ``--space`` (None: the scan's own). Call it
+    after loading ``volume``, so that a missing or unreadable file is reported as such."""
+    from . import _space
+
+    src = _space.of_source(volume)
+    if space is None:
+        return src, None
+    if src is None:
+        raise ValueError(
+            f"--space {space}: the coordinate system of {volume} is not known (NIfTI is "
+            "RAS, DICOM LPS, NRRD the 'space' of its header; other files and the built-in "
+            "examples have none), so there is nothing to convert from"
+        )
+    return space.upper(), _space.signs(src, space.upper())
+
+
+def to_space(factors, points=None, normals=None, mesh=None):
+    """Points, normals and a trimesh (in place) multiplied by ``factors``; a
+    reflection (an odd number of -1) rewinds the faces so they stay outward."""
+    if factors is None:
+        return points, normals
+    if mesh is not None:
+        mesh.vertices = np.asarray(mesh.vertices, np.float64) * factors
+        if np.prod(factors) < 0:
+            mesh.faces = np.asarray(mesh.faces)[:, ::-1].copy()
+
+    def scale(a):
+        return None if a is None else (np.asarray(a) * factors).astype(np.asarray(a).dtype)
+
+    return scale(points), scale(normals)
 
 
 def world_radius(radius: Radius, vol, surf) -> float:
@@ -129,8 +165,19 @@ def _orientation(vol) -> str:
     return "rotated" + (" with a reflection" if np.linalg.det(d) < 0 else "")
 
 
-def describe(vol, name: str, key, level: float | None = None, radii=INFO_RADII) -> str:
-    """The text of ``isojax info``: geometry, values, suggested levels and radii."""
+def _space_line(space: str | None) -> str:
+    if space is None:
+        return "space      not recorded in the file: outputs keep its coordinates, untagged"
+    if space in ("RAS", "LPS"):
+        return f"space      {space} mm: outputs are tagged SPACE={space} for 3D Slicer"
+    return f"space      {space} mm; 3D Slicer's models know RAS and LPS: use --space ras or lps"
+
+
+def describe(
+    vol, name: str, key, level: float | None = None, radii=INFO_RADII, space: str | None = None
+) -> str:
+    """The text of ``isojax info``: geometry, coordinate system (``space``, see
+    :mod:`isojax._space`), values, suggested levels and radii."""
     import isojax
 
     lo, hi = (float(x) for x in vol.value_range())
@@ -144,7 +191,8 @@ def describe(vol, name: str, key, level: float | None = None, radii=INFO_RADII) 
         f"spacing    ({sp}) world units (the file's, e.g. mm); box edges ({ext})",
         f"unit       normalised radius 1 = the longest box edge = {vol.scale:g} world units",
         f"direction  {_orientation(vol)}",
-        "affine     voxel index (i, j, k, 1) -> world (NIfTI: RAS mm; DICOM, NRRD LPS: LPS mm)",
+        _space_line(space),
+        "affine     voxel index (i, j, k, 1) -> world",
     ]
     lines += ["  " + row for row in np.array2string(vol.affine, precision=6).splitlines()]
     sub = "" if step == 1 else f", histogram of every {step}th sample per axis"

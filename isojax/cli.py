@@ -6,14 +6,15 @@
     isojax sample VOLUME [--level C] -n N [--seed S] [--density EXPR]
                   [--mode iid|stratified] [--weights continuous|step]
                   [--regions bbox|tiles|face] [--spacing SX SY SZ] [--inside auto|below|above]
-                  -o OUT.(npz|ply|xyz) [--quiet]
+                  [--space ras|lps] -o OUT.(npz|ply|xyz|vtp) [--quiet]
     isojax area   VOLUME [--level C] [-n N] [--seed S] [--spacing SX SY SZ]
     isojax poisson-disk VOLUME [--level C] (-r R | --count N) [--adaptive] [--lam L]
-                  [--seed S] [--spacing SX SY SZ] -o OUT.(npz|ply|xyz) [--quiet]
+                  [--seed S] [--spacing SX SY SZ] [--space ras|lps]
+                  -o OUT.(npz|ply|xyz|vtp) [--quiet]
     isojax mesh   VOLUME [--level C] -r R [--adaptive [--lam L] [--grade G]] [--close]
                   [--min-size N] [--refine]
-                  [--inside auto|below|above] [--seed S] [--spacing SX SY SZ]
-                  -o OUT.(ply|obj|stl|off) [--quiet]
+                  [--inside auto|below|above] [--seed S] [--spacing SX SY SZ] [--space ras|lps]
+                  -o OUT.(ply|obj|stl|off|vtk|vtp|vtu|msh|inp) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json] [-o OUT.json]
     isojax info   VOLUME [--level C] [--series UID] [--spacing SX SY SZ]
     isojax examples
@@ -22,8 +23,10 @@
 example (then ``--level`` defaults to the example's isovalue). ``-r R`` is in the
 normalised unit (the loaded volume's longest box edge = 1, also with
 ``--close``), ``-r 2mm`` in world units; a radius that would give fewer than 20
-samples is refused with a suggestion. User errors are
-reported as ``isojax: error: <message>`` on stderr with exit code 2.
+samples is refused with a suggestion. Outputs are in the scan's coordinates (RAS
+for NIfTI, LPS for DICOM, an NRRD's ``space``), or ``--space``'s, and tagged
+``SPACE=RAS``/``LPS`` for 3D Slicer where the format allows (:mod:`isojax._formats`).
+User errors are reported as ``isojax: error: <message>`` on stderr with exit code 2.
 
 Every output is written to a temporary file in the output's folder and renamed
 onto its name when complete: a failed or killed run leaves the previous file, if
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import math
 import os
 import sys
@@ -43,8 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_open
-from ._clitools import Progress, describe, parse_radius, world_radius
-from ._formats import write_mesh, write_vtp
+from ._clitools import Progress, describe, output_space, parse_radius, to_space, world_radius
+from ._formats import write_mesh, write_ply, write_vtp
 
 __all__ = ["main"]
 
@@ -133,6 +137,16 @@ def _build_parser() -> argparse.ArgumentParser:
             "(distance fields), 'above' (CT), or 'auto' (from the volume's border; default)",
         )
 
+    def add_space_arg(p):
+        p.add_argument(
+            "--space",
+            choices=("ras", "lps"),
+            default=None,
+            help="coordinate system of the output (x, y negated as needed); default: the "
+            "scan's own, RAS for NIfTI, LPS for DICOM, the 'space' of an NRRD. Files that "
+            "can say so (.vtk .vtp .stl .ply .obj) are tagged SPACE=RAS/LPS for 3D Slicer",
+        )
+
     def add_adaptive_args(p):
         p.add_argument(
             "--adaptive",
@@ -168,6 +182,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "normals), .xyz (text 'x y z nx ny nz') or .vtp (VTK points, Normals)",
     )
     add_inside_arg(ps)
+    add_space_arg(ps)
     ps.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     ps.set_defaults(func=_cmd_sample)
 
@@ -207,6 +222,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="output file: .npz (points, radii, level, radius), .ply (binary, x y z radius) "
         ", .xyz (text 'x y z radius') or .vtp (VTK points, radius)",
     )
+    add_space_arg(pp)
     pp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pp.set_defaults(func=_cmd_poisson)
 
@@ -259,8 +275,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "--output",
         required=True,
         metavar="OUT",
-        help="output mesh: .ply .obj .stl .off .vtp, or through meshio .vtk .vtu .msh .inp",
+        help="output mesh: .ply .obj .stl .off .vtk .vtp, or through meshio .vtu .msh .inp",
     )
+    add_space_arg(pm)
     pm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pm.set_defaults(func=_cmd_mesh)
 
@@ -398,42 +415,16 @@ def _output_format(path: str, formats=OUTPUT_FORMATS, what: str = "output") -> s
     return suffix
 
 
-def write_ply(path, points: np.ndarray, normals: np.ndarray | None = None, **scalars) -> None:
-    """Binary little-endian PLY point cloud: float x y z [nx ny nz] [scalars...].
-
-    Like every output of the CLI, written to a temporary file beside ``path`` and
-    renamed onto it when complete (:mod:`isojax._atomic`).
-    """
-    n = int(points.shape[0])
-    names = list("xyz") + (["nx", "ny", "nz"] if normals is not None else []) + list(scalars)
-    rec = np.empty(n, dtype=[(c, "<f4") for c in names])
-    for i, c in enumerate("xyz"):
-        rec[c] = points[:, i]
-        if normals is not None:
-            rec["n" + c] = normals[:, i]
-    for name, values in scalars.items():
-        rec[name] = values
-    header = (
-        "ply\n"
-        "format binary_little_endian 1.0\n"
-        "comment written by isojax\n"
-        f"element vertex {n}\n" + "".join(f"property float {c}\n" for c in names) + "end_header\n"
-    )
-    with atomic_open(path) as f:
-        f.write(header.encode("ascii"))
-        rec.tofile(f)
-
-
-def _write(path: str, fmt: str, points, normals, level: float) -> None:
+def _write(path: str, fmt: str, points, normals, level: float, space=None) -> None:
     points = np.asarray(points, np.float32)
     normals = np.asarray(normals, np.float32)
     if fmt == ".npz":
         with atomic_open(path) as f:  # a file object: numpy appends nothing to the name
             np.savez(f, points=points, normals=normals, level=np.float64(level))
     elif fmt == ".ply":
-        write_ply(path, points, normals)
+        write_ply(path, points, normals, space=space)
     elif fmt == ".vtp":
-        write_vtp(path, points, Normals=normals)
+        write_vtp(path, points, space=space, Normals=normals)
     else:
         with atomic_open(path) as f:
             np.savetxt(f, np.concatenate([points, normals], axis=1), fmt="%.7g")
@@ -452,6 +443,7 @@ def _cmd_sample(args) -> int:
     _check_seed(args.seed)
     density = _compile_density(args.density) if args.density is not None else None
     _, surf, level = _load_surface(args)
+    space, factors = output_space(args.volume, args.space)
     key = jax.random.key(args.seed)
 
     progress = None
@@ -476,7 +468,7 @@ def _cmd_sample(args) -> int:
             progress.close()
     seconds = time.perf_counter() - t0
 
-    _write(args.output, fmt, points, normals, level)
+    _write(args.output, fmt, *to_space(factors, points, normals), level, space)
     count = int(points.shape[0])
     rate = count / seconds if seconds > 0 else float("inf")
     print(
@@ -518,6 +510,7 @@ def _cmd_poisson(args) -> int:
     if args.count is not None:
         _check_n(args.count, "--count")
     vol, surf, level = _load_surface(args)
+    space, factors = output_space(args.volume, args.space)
     key = jax.random.key(args.seed)
     adaptive = r_world = None
     if args.radius is not None:
@@ -527,6 +520,7 @@ def _cmd_poisson(args) -> int:
             raise CLIError("--adaptive needs a base radius -r (not --count)")
         adaptive = isojax.curvature_radius(vol, surf, r_world / surf.scale, args.lam)
     pd, info = _poisson_disk(args, key, surf, r_world, adaptive, count=args.count)
+    pd = dataclasses.replace(pd, points=to_space(factors, pd.points)[0])
     points = np.asarray(pd.points, np.float32)
     radii = np.asarray(pd.radii, np.float32)
     if fmt == ".npz":
@@ -540,9 +534,9 @@ def _cmd_poisson(args) -> int:
                 radius_world=np.float64(pd.radius_world),
             )
     elif fmt == ".ply":
-        write_ply(args.output, points, radius=radii)
+        write_ply(args.output, points, space=space, radius=radii)
     elif fmt == ".vtp":
-        write_vtp(args.output, pd.points, radius=pd.radii)
+        write_vtp(args.output, pd.points, space=space, radius=pd.radii)
     else:
         with atomic_open(args.output) as f:
             np.savetxt(f, np.concatenate([points, radii[:, None]], axis=1), fmt="%.9g")
@@ -589,6 +583,7 @@ def _cmd_mesh(args) -> int:
     _output_format(args.output, MESH_FORMATS, "mesh")  # before any work
     _check_seed(args.seed)
     vol, surf, level = _load_surface(args)
+    space, factors = output_space(args.volume, args.space)
     inside = isojax.inside_of(vol, level) if args.inside == "auto" else args.inside
     r_world = world_radius(args.radius, vol, surf)  # of the loaded volume: --close keeps it
     if args.min_size < 0:
@@ -611,7 +606,8 @@ def _cmd_mesh(args) -> int:
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
     mesh = isojax.restricted_delaunay(pd, surf, inside=inside, refine=args.refine)
-    write_mesh(args.output, mesh)  # complete or absent (isojax._atomic)
+    to_space(factors, mesh=mesh)
+    write_mesh(args.output, mesh, space)  # complete or absent (isojax._atomic)
     md = mesh.metadata
     tq = isojax.triangle_quality(mesh.vertices, mesh.faces)
     print(
@@ -652,7 +648,8 @@ def _cmd_info(args) -> int:
     level = args.level
     if level is None and _is_example(args.volume):
         level = isojax.examples.default_level(args.volume)
-    print(describe(vol, str(args.volume), jax.random.key(args.seed), level=level))
+    space, _ = output_space(args.volume, None)
+    print(describe(vol, str(args.volume), jax.random.key(args.seed), level=level, space=space))
     return 0
 
 

@@ -177,6 +177,28 @@ class Volume(_Grid):
         spacing, direction, origin = _frame.split_affine(affine)
         return cls(values, spacing=spacing, origin=origin, direction=direction)
 
+    @classmethod
+    def from_pyvista(cls, image, name: str | None = None) -> Volume:
+        """A volume from a ``pyvista.ImageData`` (needs pyvista >= 0.45, the ``pyvista``
+        extra): its point array ``name`` (default: the active scalars, or the only
+        point array), origin, spacing and ``direction_matrix``; the inverse of
+        :func:`isojax.to_pyvista`. VTK's x-fastest point order becomes
+        ``values[i, j, k]``. Cell data, arrays of several components and grids
+        other than ImageData are refused with the reason (examples in
+        :mod:`isojax._pyvista`, run by ``tests/test_pyvista.py``).
+        """
+        from ._pyvista import volume_arrays
+
+        values, affine = volume_arrays(image, name)
+        return cls.from_affine(values, affine)
+
+    def to_pyvista(self, name: str = "values"):
+        """This volume as a ``pyvista.ImageData`` (see :func:`isojax.to_pyvista`): shape,
+        spacing, origin, ``direction_matrix``, and the values as point data ``name``."""
+        from ._pyvista import image
+
+        return image(self.values, self.spacing, self.origin, self.direction, name)
+
     @property
     def affine(self) -> np.ndarray:
         """The 4x4 voxel-index-to-world matrix ``[[direction * spacing, origin], [0, 1]]``."""

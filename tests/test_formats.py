@@ -1,5 +1,6 @@
-"""Formats that imaging and FEM tools read (issue 16): meshes to .vtk/.vtu/.msh/.inp
-through meshio and to .vtp, points to .vtp; every file complete or absent."""
+"""Formats that imaging and FEM tools read (issue 16): meshes to .vtu/.msh/.inp
+through meshio and to legacy .vtk and .vtp (written here, read back with VTK's own
+readers where VTK is installed), points to .vtp; every file complete or absent."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def reference(tmp_path_factory):
     return trimesh.load(path, process=False)
 
 
-@pytest.mark.parametrize("suffix", [".vtk", ".vtu", ".msh", ".inp"])
+@pytest.mark.parametrize("suffix", [".vtu", ".msh", ".inp"])
 def test_meshio_formats_read_back(tmp_path, capsys, reference, suffix):
     out = tmp_path / f"m{suffix}"
     code, _, err = run(capsys, "mesh", "torus", "-r", 0.06, "-o", out, "-q")
@@ -60,6 +61,20 @@ def test_meshio_formats_read_back(tmp_path, capsys, reference, suffix):
     m = meshio.read(out)
     np.testing.assert_allclose(m.points, reference.vertices, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(m.cells_dict["triangle"], reference.faces)  # winding kept
+    assert not [p for p in tmp_path.iterdir() if TEMP_MARK in p.name]
+
+
+def test_legacy_vtk_mesh(tmp_path, capsys, reference):
+    """POLYDATA, file version 4.2 (what 3D Slicer writes; VTK < 9 reads no 5.1)."""
+    out = tmp_path / "m.vtk"
+    code, _, err = run(capsys, "mesh", "torus", "-r", 0.06, "-o", out, "-q")
+    assert code == 0, err
+    head = out.read_bytes()[:120].split(b"\n")
+    assert head[0] == b"# vtk DataFile Version 4.2" and head[3] == b"DATASET POLYDATA"
+    pv = pytest.importorskip("pyvista")
+    poly = pv.read(out)
+    np.testing.assert_allclose(poly.points, reference.vertices, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(poly.regular_faces, reference.faces)  # winding kept
     assert not [p for p in tmp_path.iterdir() if TEMP_MARK in p.name]
 
 
@@ -92,13 +107,13 @@ def test_vtp_mesh_and_points(tmp_path, capsys, reference):
 
 def test_missing_meshio_names_the_extra(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "meshio", None)
-    code, _, err = run(capsys, "mesh", "sphere", "-r", 0.1, "-o", tmp_path / "m.vtk", "-q")
+    code, _, err = run(capsys, "mesh", "sphere", "-r", 0.1, "-o", tmp_path / "m.vtu", "-q")
     assert code == 2 and "isojax[mesh]" in err
     assert not list(tmp_path.iterdir())
 
 
 def test_failed_write_leaves_the_old_file(tmp_path, monkeypatch):
-    out = tmp_path / "m.vtk"
+    out = tmp_path / "m.vtu"
     out.write_bytes(b"old")
 
     def broken(path, mesh, file_format=None):
@@ -111,4 +126,4 @@ def test_failed_write_leaves_the_old_file(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="disk full"):
         _formats.write_mesh(out, mesh)
     assert out.read_bytes() == b"old"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.vtk"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.vtu"]
