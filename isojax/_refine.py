@@ -30,11 +30,20 @@ Violations, per kind (the keys of ``mesh.metadata["violations"]``):
     mesh (Lewiner's MC33 resolves the trilinear interpolant's ambiguous faces); a probe
     of that component is inserted.
 
-``distance``
-    a piece of the surface that the mesh does not follow (a lost handle or tunnel, a
-    missed sheet): a probe whose distance to the mesh exceeds half its distance to its
-    nearest sample (on a smooth piece the mesh is within ``O(d^2 / lfs)`` of the surface);
-    that probe is inserted.
+``topology``
+    a component of the surface whose mesh has the wrong topology (a lost handle or
+    tunnel, a missed sheet, two pieces where there is one) although every local check
+    passes. The surface's components and their Euler characteristics are those of the
+    marching-cubes mesh (Lewiner's MC33, which resolves the trilinear interpolant's
+    ambiguous faces; components cut by the volume's box are not compared). Each
+    triangle belongs to the component of its vertices (their nearest probe); a triangle
+    whose vertices lie on different components is a bridge, and its component counts as
+    wrong too. Where a component is wrong, its restricted Voronoi cells are traced on
+    a finer marching-cubes mesh (``FINE`` cells per voxel edge; each vertex in the cell
+    of its nearest sample): a cell that is not a disk (Euler characteristic <= 0: a
+    handle or tunnel inside it, or a thin tube through one of its facets) gets its
+    farthest surface point. Once every local check passes, probes farther from every
+    triangle than twice their nearest-sample distance (a lost sheet) are inserted too.
 
 ``quality`` (a shape bound, not a topological violation): a facet whose surface Delaunay
 ball is larger than ``ratio`` times its shortest edge; its ball centre is inserted,
@@ -64,8 +73,9 @@ from scipy.spatial import cKDTree
 
 from ._rdt import _cell_row, _cubic, _dda_axis, _dda_start, _knots, _poly
 
-KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "distance")
-_FAR = 0.5  # a probe farther than this times its nearest-sample distance from the mesh
+KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "topology")
+_FAR_ON_WRONG = 2.0  # on a wrong component: probes farther than this times their sample distance
+FINE = 4  # fine marching-cubes cells per voxel edge, to trace restricted Voronoi cells
 RATIO = 1.0 / (2.0 * np.sin(np.radians(26.0)))  # ball / shortest edge: angles >= 26 deg
 _REACH_FACTOR = 3.0  # rho = min(r, 3 d_2)
 _MAX_ROUNDS = 40
@@ -171,7 +181,7 @@ def voronoi_edge_crossings(faces, segs, pts, keys, corners, org0, h, dims):
 class Probes:
     """Exact surface points (the voxels' edge crossings) labelled by surface component."""
 
-    def __init__(self, mesh):
+    def __init__(self, mesh, fine=None):
         v = np.asarray(mesh.vertices, np.float64)
         f = np.asarray(mesh.faces, np.int64)
         e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
@@ -183,6 +193,142 @@ class Probes:
         _, self.label = np.unique(lab[used], return_inverse=True)
         self.components = int(self.label.max(initial=-1) + 1)
         self.tree = cKDTree(self.points)
+        # per component: Euler characteristic, and whether it is closed (no boundary edge)
+        remap = np.full(v.shape[0], -1, np.int64)
+        remap[used] = np.arange(self.points.shape[0])
+        self.faces = remap[f]
+        self.euler, self.closed = _component_topology(self.faces, self.label, self.components)
+        self._fine, self._fine_mesh = fine, None
+
+    def fine(self):
+        """``(points, faces, edges, label)`` of the finer marching-cubes mesh (built once).
+
+        Its vertices lie on the fine grid's edges, along which the trilinear interpolant
+        is linear: exact surface points, like the probes.
+        """
+        if self._fine_mesh is None:
+            m = self._fine()
+            v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+            _, near = self.tree.query(v)
+            e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+            e = np.unique(e[:, 0] * v.shape[0] + e[:, 1])
+            e = np.stack([e // v.shape[0], e % v.shape[0]], axis=1)
+            self._fine_mesh = (v, f, e, self.label[near])
+        return self._fine_mesh
+
+
+def _component_topology(faces: np.ndarray, label: np.ndarray, k: int):
+    """Euler characteristic (V - E + F) and closedness of each of ``k`` labelled pieces.
+
+    ``label`` gives each vertex's piece; every face must lie in one piece.
+    """
+    n = label.size
+    fl = label[faces[:, 0]] if faces.shape[0] else np.zeros(0, np.int64)
+    code, first, mult = np.unique(
+        np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1) @ np.array([n, 1]),
+        return_index=True,
+        return_counts=True,
+    )
+    el = np.repeat(fl, 3)[first]
+    used = np.zeros(n, bool)
+    used[faces.ravel()] = True
+    euler = (
+        np.bincount(label[used], minlength=k)
+        - np.bincount(el, minlength=k)
+        + np.bincount(fl, minlength=k)
+    )
+    open_ = np.bincount(el[mult == 1], minlength=k) > 0
+    return euler.astype(np.int64), ~open_
+
+
+def _topology_check(pts, faces, own_label, probes, dist, near_box, local_ok):
+    """Components whose mesh has the wrong topology, and the probes to insert on them.
+
+    Local violations are fixed first (they usually are the cause): with any left
+    (``local_ok`` false) only each wrong component's worst triangle gets a point.
+    """
+    k = probes.components
+    nf = faces.shape[0]
+    fl = own_label[faces]
+    bridge = (fl[:, 0] != fl[:, 1]) | (fl[:, 1] != fl[:, 2])
+    wrong = np.zeros(k, bool)
+    wrong[fl[bridge].ravel()] = True
+    ok = ~bridge
+    sub = faces[ok]
+    # the mesh's pieces per component: Euler characteristic and number of pieces
+    if sub.shape[0]:
+        used = np.unique(sub)
+        remap = np.full(pts.shape[0], -1, np.int64)
+        remap[used] = np.arange(used.size)
+        local = remap[sub]
+        e = local[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        g = coo_matrix((np.ones(e.shape[0]), (e[:, 0], e[:, 1])), shape=(used.size,) * 2)
+        npieces, piece = connected_components(g, directed=False)
+        vlab = own_label[used]
+        euler, _ = _component_topology(local, vlab, k)
+        pieces = np.bincount(np.unique(vlab * npieces + piece) // npieces, minlength=k)
+    else:
+        euler, pieces = np.zeros(k, np.int64), np.zeros(k, np.int64)
+    cut = np.zeros(k, bool)  # components cut by the volume's box: not compared
+    cut[probes.label[near_box(probes.points)]] = True
+    cut |= ~probes.closed
+    wrong |= ~cut & ((euler != probes.euler) | (pieces != 1))
+    if not wrong.any():
+        return wrong, np.zeros((0, 3)), np.zeros(0)
+    from .quality import _TriangleGrid
+
+    take = []
+    # the surface away from the mesh: a lost sheet (probes far from every triangle)
+    on = wrong[probes.label]
+    if local_ok and nf and on.any():
+        idx = np.flatnonzero(on & (dist > 0.0))
+        gap = _TriangleGrid(pts, faces).distance(probes.points[idx])
+        lost = idx[gap > _FAR_ON_WRONG * dist[idx]]
+        take.append((probes.points[lost], dist[lost]))
+    # a handle or tunnel inside one Voronoi cell, or through one Voronoi facet: the
+    # restricted Voronoi cell of a sample, traced on the fine marching-cubes mesh (each
+    # vertex in the cell of its nearest sample), is not a disk (Euler characteristic <= 0)
+    if probes._fine is not None:
+        fv, ff, fe, flab = probes.fine()
+        sel = wrong[flab]
+        if sel.any():
+            take.append(_non_disk_cells(pts, fv, ff, fe, sel))
+    if not take:
+        return wrong, np.zeros((0, 3)), np.zeros(0)
+    return wrong, np.concatenate([x for x, _ in take]), np.concatenate([d for _, d in take])
+
+
+def _non_disk_cells(pts, fv, ff, fe, sel):
+    """Per sample whose restricted Voronoi cell is not a disk, its farthest surface point.
+
+    ``fv``, ``ff``, ``fe``: a fine mesh of exact surface points, its faces and edges;
+    ``sel``: its vertices to look at.
+    The cell of sample ``p`` is the sub-complex of vertices nearest ``p`` (edges and
+    triangles with all their vertices there); Euler characteristic <= 0 means a hole.
+    Returns ``(points, distances)``.
+    """
+    n = pts.shape[0]
+    keep = np.flatnonzero(sel)
+    dist, lab = cKDTree(pts).query(fv[keep])
+    owner = np.full(fv.shape[0], -1, np.int64)
+    owner[keep] = lab
+    f = ff[np.all(owner[ff] >= 0, axis=1)]
+    e = fe[np.all(owner[fe] >= 0, axis=1)]
+    same_e = owner[e[:, 0]] == owner[e[:, 1]]
+    same_f = (owner[f[:, 0]] == owner[f[:, 1]]) & (owner[f[:, 1]] == owner[f[:, 2]])
+    chi = (
+        np.bincount(lab, minlength=n)
+        - np.bincount(owner[e[same_e, 0]], minlength=n)
+        + np.bincount(owner[f[same_f, 0]], minlength=n)
+    )
+    bad = (chi <= 0)[lab]
+    if not bad.any():
+        return np.zeros((0, 3)), np.zeros(0)
+    idx, who = np.flatnonzero(bad), lab[bad]
+    order = np.lexsort((-dist[idx], who))
+    first = np.r_[True, who[order][1:] != who[order][:-1]]
+    best = idx[order][first]
+    return fv[keep[best]], dist[best]
 
 
 def reach(pts: np.ndarray, rho: np.ndarray) -> np.ndarray:
@@ -305,16 +451,15 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
             cand_x.append(probes.points[best])
             cand_d.append(dist[best])
             cand_k.append(np.full(best.size, kind))
-    # pieces of the surface far from the mesh (relative to the local spacing)
+    # components meshed with the wrong topology although every local check passes
     if probes is not None and probes.points.shape[0] and nf:
-        from .quality import _TriangleGrid
-
-        gap = _TriangleGrid(pts, faces).distance(probes.points)
-        lost = (gap > _FAR * dist) & (dist > 0.0)
-        counts["distance"] = int(lost.sum())
-        cand_x.append(probes.points[lost])
-        cand_d.append(dist[lost])
-        cand_k.append(np.full(int(lost.sum()), 5))
+        wrong, tx, td = _topology_check(
+            pts, faces, own_label, probes, dist, near_box, local_ok=not any(counts.values())
+        )
+        counts["topology"] = int(wrong.sum())
+        cand_x.append(tx)
+        cand_d.append(td)
+        cand_k.append(np.full(td.size, 5))
     # shape: surface Delaunay ball against the shortest edge
     if nf and ratio is not None:
         e = np.stack(

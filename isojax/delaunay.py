@@ -166,11 +166,13 @@ def restricted_delaunay(
         (default, as the CLI): :func:`inside_of`'s guess from the volume's
         border, stored by :func:`isojax.isosurface` as ``surf.inside``.
     refine : bool
-        Experimental, off by default: insert exact surface points where the
-        topological ball property fails (:mod:`isojax._refine`), until no violation
-        is left or the budget is spent, keeping the round with the fewest. It does
-        not yet certify noisy CT or random fields, and inserted points void the
-        angle theorem locally; ``False`` is the paper's plain construction.
+        Off by default: insert exact surface points where the topological ball
+        property fails (:mod:`isojax._refine`), and then where a triangle's angles
+        drop below 26°, until no violation is left or the budget is spent, keeping
+        the round with the fewest. ``certified`` means closed, manifold, oriented,
+        every sample used and marching cubes' topology per component. It certifies
+        most smooth fields; near a saddle whose value is almost the level
+        (CT scans) it may not. ``False`` is the paper's plain construction.
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -304,7 +306,10 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
 
     # probes in the cells' (aligned) frame, like the samples
     aligned = dataclasses.replace(surf, frame=None)
-    probes = _R.Probes(marching_cubes(aligned, refine=1, inside=inside))
+    probes = _R.Probes(
+        marching_cubes(aligned, refine=1, inside=inside),
+        fine=lambda: marching_cubes(aligned, refine=_R.FINE, inside=inside),
+    )
     n0 = pts.shape[0]
     cap = np.full(n0, float(rho.max()))
     cap[:] = rho
@@ -319,8 +324,9 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
         if found is None:
             found = dict(counts)
         left = sum(counts[k] for k in _R.KINDS)
-        if best is None or left < best[0]:
-            best = (left, counts, pts, faces, xs)
+        score = (left, counts["quality"])  # topology first, then shape
+        if best is None or score < best[0]:
+            best = (score, counts, pts, faces, xs)
         if (left == 0 and counts["quality"] == 0) or rounds >= _R._MAX_ROUNDS:
             break
         # an inserted point left in no triangle is taken out again, for good

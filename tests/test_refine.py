@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 import isojax
@@ -90,6 +93,107 @@ def test_random_field_report_and_never_worse_than_plain():
     assert md["boundary_edges"] == int(np.sum(mult == 1))
     # negative control: the plain construction fails the issue's checks on this input
     assert not exact(plain, vol, 0.0)
+
+
+def min_angle(mesh):
+    v = mesh.vertices[mesh.faces]
+    out = []
+    for i in range(3):
+        u, w = v[:, (i + 1) % 3] - v[:, i], v[:, (i + 2) % 3] - v[:, i]
+        c = np.sum(u * w, axis=1) / np.linalg.norm(u, axis=1) / np.linalg.norm(w, axis=1)
+        out.append(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return float(np.min(out))
+
+
+def test_random_field_certified_with_marching_cubes_topology():
+    """48^3, sigma 2.5 voxels, r = 0.02 (the issue's field): the plain mesh has holes,
+    non-manifold edges and the wrong Euler characteristic; refinement certifies it with a
+    few dozen points, and the certified mesh is closed, oriented and of marching cubes'
+    topology, with every angle above Chew's bound."""
+    vol = random_field(48, seed=0)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.02)
+    plain = isojax.restricted_delaunay(pd, surf, refine=False)
+    assert not exact(plain, vol, 0.0)  # negative control: the same checks fail unrefined
+    assert topology(plain.faces, len(plain.vertices)) != mc_topology(vol, 0.0)
+    mesh = isojax.restricted_delaunay(pd, surf, refine=True)
+    md = mesh.metadata
+    assert md["violations"]["topology"] >= 1  # found in the plain mesh ...
+    assert md["certified"] and md["violations_left"]["quality"] == 0
+    assert exact(mesh, vol, 0.0)
+    assert md["inserted"] < 0.01 * len(pd)
+    assert min_angle(mesh) >= 26.0 - 1e-6
+
+
+def test_topology_check_sees_a_lost_handle():
+    """A torus meshed as if it were a sphere is caught: a wrong Euler characteristic on a
+    closed component is a ``topology`` violation even when every local check passes."""
+    surf = isojax.isosurface(isojax.examples.torus(48), 0.0)
+    probes = _refine.Probes(isojax.marching_cubes(surf, refine=1))
+    assert probes.components == 1 and probes.euler.tolist() == [0] and probes.closed.all()
+    ball = trimesh.creation.icosphere(subdivisions=3)
+    pts = np.asarray(ball.vertices) * 0.3
+    own = probes.label[probes.tree.query(pts)[1]]
+    dist = cKDTree(pts).query(probes.points)[0]
+    wrong, x, d = _refine._topology_check(
+        pts, np.asarray(ball.faces), own, probes, dist, lambda q: np.zeros(len(q), bool), True
+    )
+    assert wrong.tolist() == [True]
+    # control: the marching-cubes mesh itself is right
+    mc = isojax.marching_cubes(surf, refine=1)
+    mv, mf = np.asarray(mc.vertices), np.asarray(mc.faces)
+    own = probes.label[probes.tree.query(mv)[1]]
+    dist = cKDTree(mv).query(probes.points)[0]
+    wrong, _, _ = _refine._topology_check(
+        mv, mf, own, probes, dist, lambda q: np.zeros(len(q), bool), True
+    )
+    assert not wrong.any()
+
+
+def test_non_disk_restricted_voronoi_cells():
+    """On a torus traced finely, one sample alone owns an annulus (a whole ring of the
+    tube): its cell is found; with samples all round it, none is."""
+    surf = isojax.isosurface(isojax.examples.torus(48), 0.0)
+    fine = isojax.marching_cubes(surf, refine=2)
+    fv, ff = np.asarray(fine.vertices), np.asarray(fine.faces)
+    e = np.unique(np.sort(ff[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    sel = np.ones(len(fv), bool)
+    # samples: vertices spread over the surface (farthest-point order)
+    rng = np.random.default_rng(0)
+    good = fv[rng.choice(len(fv), 400, replace=False)]
+    x, _ = _refine._non_disk_cells(good, fv, ff, e, sel)
+    assert len(x) == 0
+    # two samples only, one per side of the hole: each owns an annulus-like half torus
+    two = fv[[np.argmin(fv[:, 0]), np.argmax(fv[:, 0])]]
+    x, d = _refine._non_disk_cells(two, fv, ff, e, sel)
+    assert len(x) == 2 and np.all(d > 0)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    sigma=st.sampled_from([2.0, 2.5, 3.0]),
+    radius=st.sampled_from([0.03, 0.04, 0.05]),
+)
+def test_certificate_is_sound(seed, sigma, radius):
+    """Random smooth volumes: whenever refinement says ``certified``, the mesh is closed,
+    manifold, oriented, uses every sample and has marching cubes' topology; with no
+    quality violation left, every angle is above Chew's bound asin(1 / (2 ratio))."""
+    vol = random_field(28, seed=seed, sigma=sigma)
+    surf = isojax.isosurface(vol, 0.0)
+    if surf.num_boundary_cells == 0:
+        return
+    pd, _ = isojax.poisson_disk(jax.random.key(seed), surf, radius=radius)
+    if len(pd) < 3:
+        return
+    mesh = isojax.restricted_delaunay(pd, surf, refine=True)
+    md = mesh.metadata
+    assert md["certified"] == (_tbp(md) == 0)
+    if md["certified"]:
+        assert exact(mesh, vol, 0.0)
+        if md["violations_left"]["quality"] == 0:
+            bound = np.degrees(np.arcsin(1.0 / (2.0 * _refine.RATIO)))
+            assert min_angle(mesh) >= bound - 1e-6
 
 
 def test_smooth_closed_surface_needs_no_insertion(key):
