@@ -6,6 +6,10 @@ and on the same trilinear isosurface:
 - ``MC``: scikit-image ``marching_cubes`` of the voxels at the level.
 - ``MPS``: ``isojax.poisson_disk`` (uniform, r = 0.008 normalised, maximal) then
   ``isojax.restricted_delaunay``; sampling and meshing seconds reported apart.
+- ``MPS+refine``: the same sample meshed with ``refine=True`` (refinement to the
+  topological ball property, then to angles >= 26 deg); meshing seconds include it, and
+  the points inserted and whether the mesh is certified are reported. Its total time is
+  compared with CGAL's in the notes (``--no-refine`` skips the row).
 - ``AMPS``: the same with ``isojax.curvature_radius(vol, surf, r, lam=8, grade=0.15)``
   (the paper's lambda; the field graded so that it grows at most 0.15 per unit length);
   the radius-field time is part of sampling. MPS and AMPS: the fastest of ``--repeat``
@@ -26,7 +30,10 @@ Every mesh is measured by ``isojax.mesh_quality`` against ``isojax.marching_cube
 same interpolant refined 4x per cell edge (2x or 1x where that would exceed
 ``--max-reference`` vertices; the factor is printed): Q1 and Q2 min/avg, angles, Hausdorff
 and RMS distances in % of the reference's bounding-box diagonal, % of triangles with an
-angle below 30 deg, % of vertices of valence 5-7, plus the topology counts.
+angle below 30 deg, % of vertices of valence 5-7, plus the topology counts: boundary and
+non-manifold edges, watertight (trimesh ``is_watertight`` and ``is_winding_consistent``),
+and the Euler characteristic and components next to marching cubes' (the MC row, whose
+Lewiner MC33 cases resolve the trilinear interpolant's ambiguous faces).
 
 Usage::
 
@@ -59,11 +66,12 @@ from isojax._atomic import atomic_open
 
 HERE = Path(__file__).resolve().parent
 CT = {
-    # name -> (file under DATA, level)
-    "headsq": ("headsq.nrrd", 500.0),
-    "bunny": ("bunny_ct_half.nrrd", 1000.0),
-    "bunny_full": ("bunny_ct_full.nrrd", 1000.0),
-    "pelvis": ("vhf_pelvis.nrrd", 200.0),
+    # name -> (file under DATA, level): integer data at x.5, off the lattice of values, so
+    # that no voxel sits exactly on the level (degenerate; docs/design.md §10)
+    "headsq": ("headsq.nrrd", 500.5),
+    "bunny": ("bunny_ct_half.nrrd", 1000.5),
+    "bunny_full": ("bunny_ct_full.nrrd", 1000.5),
+    "pelvis": ("vhf_pelvis.nrrd", 200.5),
 }
 MESHES = {
     "genus3": "meshes/genus3.off",
@@ -94,7 +102,10 @@ COLUMNS = [
     ("sampling s", "sampling_s"),
     ("meshing s", "meshing_s"),
     ("bnd/nm edges", ("boundary_edges", "non_manifold_edges")),
-    ("χ", "euler"),
+    ("watertight", "watertight"),
+    ("χ (MC)", ("euler", "mc_euler")),
+    ("comps (MC)", ("components", "mc_components")),
+    ("inserted", "inserted"),
 ]
 
 
@@ -160,9 +171,10 @@ def run_mc(vol, level, inside):
     return mesh, {"sampling_s": math.nan, "meshing_s": dt}
 
 
-def run_mps(key, vol, surf, inside, adaptive: bool, repeat: int):
+def run_mps(key, vol, surf, inside, adaptive: bool, repeat: int, refine: bool = False):
     """Best of ``repeat`` runs (keys folded from ``key``): the first run of a shape also
-    JIT-compiles, which the best of two leaves out."""
+    JIT-compiles, which the best of two leaves out. ``refine``: meshing includes the
+    refinement to the topological ball property (one run: it is deterministic)."""
     best = None
     for i in range(repeat):
         k = jax.random.fold_in(key, i)
@@ -172,9 +184,17 @@ def run_mps(key, vol, surf, inside, adaptive: bool, repeat: int):
             field = isojax.curvature_radius(vol, surf, RADIUS, LAM, grade=GRADE)
         pd, info = isojax.poisson_disk(k, surf, radius=RADIUS, adaptive=field, lam=LAM)
         ts = time.perf_counter() - t0
-        tm, mesh = timed(lambda pd=pd: isojax.restricted_delaunay(pd, surf, inside=inside))
+        tm, mesh = timed(
+            lambda pd=pd: isojax.restricted_delaunay(pd, surf, inside=inside, refine=refine)
+        )
         if best is None or ts + tm < best[1]["sampling_s"] + best[1]["meshing_s"]:
-            best = (mesh, {"sampling_s": ts, "meshing_s": tm, "maximal": bool(info.maximal)})
+            extra = {"sampling_s": ts, "meshing_s": tm, "maximal": bool(info.maximal)}
+            if refine:
+                md = mesh.metadata
+                extra.update(inserted=md["inserted"], certified=bool(md["certified"]))
+            best = (mesh, extra)
+        if refine:
+            break
     return best
 
 
@@ -266,7 +286,9 @@ def fmt(key, row):
             return x
         if x is None or (isinstance(x, float) and math.isnan(x)):
             return "–"
-        if k in ("vertices", "boundary_edges", "non_manifold_edges", "euler"):
+        if isinstance(x, bool):
+            return "yes" if x else "no"
+        if k in ("vertices", "boundary_edges", "non_manifold_edges", "euler", "mc_euler"):
             return f"{int(x):,}" if k == "vertices" else str(int(x))
         if k.startswith(("q1", "q2")):
             return f"{x:.4f}" if x < 0.01 else f"{x:.3f}"
@@ -276,6 +298,8 @@ def fmt(key, row):
             return f"{x:.3f}"
         if k in ("pct_angle_below_30", "v567"):
             return f"{x:.2f}" if k == "pct_angle_below_30" else f"{x:.1f}"
+        if k in ("components", "mc_components", "inserted"):
+            return f"{int(x):,}"
         return f"{x:.3g}"
 
     return "/".join(one(k) for k in key) if isinstance(key, tuple) else one(key)
@@ -308,6 +332,12 @@ CSV_KEYS = [
     "boundary_edges",
     "non_manifold_edges",
     "euler",
+    "components",
+    "mc_euler",
+    "mc_components",
+    "watertight",
+    "inserted",
+    "certified",
     "degenerate_faces",
     "reference_refine",
 ]
@@ -316,6 +346,7 @@ CSV_KEYS = [
 def measure(method, mesh, extra, ref, refine, name, samples, seed):
     q = isojax.mesh_quality(mesh, reference=ref, samples=samples, seed=seed)
     row = {"input": name, "method": method, **q, **extra, "reference_refine": refine}
+    row["watertight"] = bool(mesh.is_watertight and mesh.is_winding_consistent)
     vps = row["vertices"] / (np.nan_to_num(row["sampling_s"]) + row["meshing_s"])
     row["vertices_per_s"] = vps
     return row
@@ -336,6 +367,8 @@ def run_input(name, args, rows, notes):
 
     def add(method, mesh, extra):
         row = measure(method, mesh, extra, ref, refine, name, args.samples, args.seed)
+        if done:  # marching cubes (Lewiner's MC33) is the topology to match
+            row.update(mc_euler=done[0]["euler"], mc_components=done[0]["components"])
         rows.append(row)
         done.append(row)
         print("  " + " | ".join(f"{c} {fmt(k, row)}" for c, k in COLUMNS[1:]), flush=True)
@@ -343,6 +376,9 @@ def run_input(name, args, rows, notes):
     add("MC", *run_mc(vol, level, inside))
     add("MPS", *run_mps(key, vol, surf, inside, False, args.repeat))
     mps = done[-1]
+    if args.refine:
+        add("MPS+refine", *run_mps(key, vol, surf, inside, False, 1, refine=True))
+        ref_row = done[-1]
     if args.adaptive:
         add("AMPS", *run_mps(key, vol, surf, inside, True, args.repeat))
     if args.cgal:
@@ -357,6 +393,13 @@ def run_input(name, args, rows, notes):
             add("CGAL", mesh, {k: v for k, v in extra.items() if k != "log"})
             cg = done[-1]
             ratio = mps["vertices_per_s"] / cg["vertices_per_s"]
+            if args.refine:
+                total = ref_row["sampling_s"] + ref_row["meshing_s"]
+                notes.append(
+                    f"{name}: MPS+refine {total:.1f} s (certified: {ref_row['certified']}, "
+                    f"{ref_row['inserted']:,} points inserted) vs CGAL {cg['meshing_s']:.1f} s "
+                    f"({total / cg['meshing_s']:.2f}x; target <= 1x for a certified mesh)"
+                )
             notes.append(
                 f"{name}: MPS {mps['vertices_per_s']:,.0f} vertices/s (sampling + meshing) vs "
                 f"CGAL {cg['vertices_per_s']:,.0f} ({ratio:.1f}x); Q1 min MPS "
@@ -383,6 +426,7 @@ def main(argv=None):
     p.add_argument("--max-reference", type=int, default=16_000_000)
     p.add_argument("--no-cgal", dest="cgal", action="store_false")
     p.add_argument("--no-adaptive", dest="adaptive", action="store_false")
+    p.add_argument("--no-refine", dest="refine", action="store_false", help="skip MPS+refine")
     p.add_argument("--cgal-tries", type=int, default=4)
     p.add_argument("--cgal-timeout", type=float, default=600.0)
     p.add_argument("--out", type=Path, default=HERE / "results")

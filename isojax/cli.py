@@ -629,6 +629,9 @@ def _cmd_mesh(args) -> int:
                if md["certified"] else f"NOT certified, violations left: {left}")
         )  # fmt: skip
     print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
+    holes = md["boundary_edges"] - md["box_boundary_edges"] + md["non_manifold_edges"]
+    if holes and not args.refine:
+        print("not a closed manifold: --refine inserts surface points where it is not")
     if md["box_boundary_edges"] and not args.close:
         print("the surface is cut by the volume's box; --close closes it there")
     return 0

@@ -664,6 +664,16 @@ def _rng(seed):
 # --------------------------------------------------------------------------- the table
 
 
+def _components(edges: np.ndarray, n: int, used: np.ndarray) -> int:
+    """Connected components of the vertices that faces use."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    return int(np.unique(lab[used]).size)
+
+
 def mesh_quality(mesh, reference=None, *, samples: int = 200_000, seed=0) -> dict:
     """The paper's mesh statistics (Table 2), topology counts and distances to a reference.
 
@@ -684,7 +694,8 @@ def mesh_quality(mesh, reference=None, *, samples: int = 200_000, seed=0) -> dic
         ``vertices``, ``faces``: counts (``vertices`` includes unreferenced ones);
         ``unreferenced_vertices``; ``edges``: unique edges; ``boundary_edges``: edges with 1
         face; ``non_manifold_edges``: edges with more than 2 faces; ``euler``: V - E + F with V
-        the referenced vertices (2 for a sphere, 0 for a torus); ``degenerate_faces``: zero-area
+        the referenced vertices (2 for a sphere, 0 for a torus); ``components``: connected
+        pieces of the referenced vertices; ``degenerate_faces``: zero-area
         triangles (``2A <= 1e-12 h^2``), counted here and left out of every per-triangle
         statistic below;
         ``q1_min``, ``q1_avg``, ``q2_min``, ``q2_avg`` (see :func:`triangle_quality`);
@@ -729,6 +740,7 @@ def mesh_quality(mesh, reference=None, *, samples: int = 200_000, seed=0) -> dic
         "boundary_edges": int(np.sum(count == 1)),
         "non_manifold_edges": int(np.sum(count > 2)),
         "euler": int(used.sum() - edges.shape[0] + f.shape[0]),
+        "components": _components(edges, v.shape[0], used),
         "degenerate_faces": int(np.sum(~ok)),
         "q1_min": stat(np.min, tq["q1"]),
         "q1_avg": stat(np.mean, tq["q1"]),

@@ -83,12 +83,18 @@ def test_mesh_quality_topology_counts():
 
     torus = trimesh.creation.torus(1.0, 0.3, major_sections=24, minor_sections=12)
     assert isojax.mesh_quality(torus)["euler"] == 0
+    assert isojax.mesh_quality(torus)["components"] == 1
+    # two spheres: two components, and the unreferenced vertex above is not one
+    two = trimesh.util.concatenate(
+        [trimesh.creation.icosphere(1), trimesh.creation.icosphere(1).apply_translation([3, 0, 0])]
+    )
+    assert (isojax.mesh_quality(two)["components"], isojax.mesh_quality(two)["euler"]) == (2, 4)
 
     # three triangles on one edge: non-manifold, counted
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [5, 5, 5]], float)
     q = isojax.mesh_quality(trimesh.Trimesh(v, [[0, 1, 2], [1, 0, 3], [0, 1, 4]], process=False))
     assert q["non_manifold_edges"] == 1 and q["unreferenced_vertices"] == 1
-    assert q["euler"] == 5 - 7 + 3
+    assert q["euler"] == 5 - 7 + 3 and q["components"] == 1
 
 
 def test_degenerate_faces_are_counted_and_left_out():
