@@ -28,7 +28,8 @@ Violations, per kind (the keys of ``mesh.metadata["violations"]``):
     or a sheet within ``r``, with no sample of its own): found with probe points, the
     exact edge crossings of the voxels, labelled by the components of the marching-cubes
     mesh (Lewiner's MC33 resolves the trilinear interpolant's ambiguous faces); a probe
-    of that component is inserted.
+    of that component is inserted, and a component with no sample at all gets four
+    far-apart probes at once (what a closed mesh of a small blob needs).
 
 ``topology``
     a component of the surface whose mesh has the wrong topology (a lost handle or
@@ -215,6 +216,27 @@ class Probes:
             e = np.stack([e // v.shape[0], e % v.shape[0]], axis=1)
             self._fine_mesh = (v, f, e, self.label[near])
         return self._fine_mesh
+
+
+def _spread_probes(probes, which: np.ndarray, k: int = 4):
+    """Up to ``k`` probes per component in ``which``, by farthest-point order, and the
+    half of their smallest mutual distance (so that :func:`select` keeps them all)."""
+    xs, ds = [], []
+    order = np.argsort(probes.label, kind="stable")
+    bounds = np.searchsorted(probes.label[order], np.arange(probes.components + 1))
+    for c in np.flatnonzero(which):
+        p = probes.points[order[bounds[c] : bounds[c + 1]]]
+        take = [0]
+        d = np.linalg.norm(p - p[0], axis=1)
+        for _ in range(min(k, p.shape[0]) - 1):
+            take.append(int(np.argmax(d)))
+            d = np.minimum(d, np.linalg.norm(p - p[take[-1]], axis=1))
+        q = p[np.unique(take)]
+        gap = np.linalg.norm(q[:, None] - q[None], axis=2)
+        gap[np.diag_indices(q.shape[0])] = np.inf
+        xs.append(q)
+        ds.append(np.full(q.shape[0], 0.5 * float(gap.min()) if q.shape[0] > 1 else 0.0))
+    return np.concatenate(xs), np.concatenate(ds)
 
 
 def _component_topology(faces: np.ndarray, label: np.ndarray, k: int):
@@ -451,6 +473,15 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
             cand_x.append(probes.points[best])
             cand_d.append(dist[best])
             cand_k.append(np.full(best.size, kind))
+        # a component with no sample of its own (a blob smaller than r): the four
+        # far-apart probes a closed mesh of it needs (a tetrahedron), all in one round
+        unsampled = np.ones(probes.components, bool)
+        unsampled[own_label] = False
+        if unsampled.any():
+            bx, bd = _spread_probes(probes, unsampled)
+            cand_x.append(bx)
+            cand_d.append(bd)
+            cand_k.append(np.full(bd.size, 4))
     # components meshed with the wrong topology although every local check passes
     if probes is not None and probes.points.shape[0] and nf:
         wrong, tx, td = _topology_check(
