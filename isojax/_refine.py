@@ -267,7 +267,7 @@ def _topology_check(pts, faces, own_label, probes, dist, near_box, local_ok):
     """Components whose mesh has the wrong topology, and the probes to insert on them.
 
     Local violations are fixed first (they usually are the cause): with any left
-    (``local_ok`` false) only each wrong component's worst triangle gets a point.
+    (``local_ok`` false) the components are only compared, and nothing is inserted.
     """
     k = probes.components
     nf = faces.shape[0]
@@ -295,29 +295,24 @@ def _topology_check(pts, faces, own_label, probes, dist, near_box, local_ok):
     cut[probes.label[near_box(probes.points)]] = True
     cut |= ~probes.closed
     wrong |= ~cut & ((euler != probes.euler) | (pieces != 1))
-    if not wrong.any():
+    if not (local_ok and nf and wrong.any()):
         return wrong, np.zeros((0, 3)), np.zeros(0)
     from .quality import _TriangleGrid
 
-    take = []
     # the surface away from the mesh: a lost sheet (probes far from every triangle)
-    on = wrong[probes.label]
-    if local_ok and nf and on.any():
-        idx = np.flatnonzero(on & (dist > 0.0))
-        gap = _TriangleGrid(pts, faces).distance(probes.points[idx])
-        lost = idx[gap > _FAR_ON_WRONG * dist[idx]]
-        take.append((probes.points[lost], dist[lost]))
+    idx = np.flatnonzero(wrong[probes.label] & (dist > 0.0))
+    gap = _TriangleGrid(pts, faces).distance(probes.points[idx])
+    lost = idx[gap > _FAR_ON_WRONG * dist[idx]]
+    xs, ds = [probes.points[lost]], [dist[lost]]
     # a handle or tunnel inside one Voronoi cell, or through one Voronoi facet: the
     # restricted Voronoi cell of a sample, traced on the fine marching-cubes mesh (each
     # vertex in the cell of its nearest sample), is not a disk (Euler characteristic <= 0)
     if probes._fine is not None:
         fv, ff, fe, flab = probes.fine()
-        sel = wrong[flab]
-        if sel.any():
-            take.append(_non_disk_cells(pts, fv, ff, fe, sel))
-    if not take:
-        return wrong, np.zeros((0, 3)), np.zeros(0)
-    return wrong, np.concatenate([x for x, _ in take]), np.concatenate([d for _, d in take])
+        x, d = _non_disk_cells(pts, fv, ff, fe, wrong[flab])
+        xs.append(x)
+        ds.append(d)
+    return wrong, np.concatenate(xs), np.concatenate(ds)
 
 
 def _non_disk_cells(pts, fv, ff, fe, sel):
@@ -331,6 +326,8 @@ def _non_disk_cells(pts, fv, ff, fe, sel):
     """
     n = pts.shape[0]
     keep = np.flatnonzero(sel)
+    if keep.size == 0:
+        return np.zeros((0, 3)), np.zeros(0)
     dist, lab = cKDTree(pts).query(fv[keep])
     owner = np.full(fv.shape[0], -1, np.int64)
     owner[keep] = lab
