@@ -197,8 +197,7 @@ class Probes:
         # per component: Euler characteristic, and whether it is closed (no boundary edge)
         remap = np.full(v.shape[0], -1, np.int64)
         remap[used] = np.arange(self.points.shape[0])
-        self.faces = remap[f]
-        self.euler, self.closed = _component_topology(self.faces, self.label, self.components)
+        self.euler, self.closed = _component_topology(remap[f], self.label, self.components)
         self._fine, self._fine_mesh = fine, None
 
     def fine(self):
@@ -246,7 +245,7 @@ def _component_topology(faces: np.ndarray, label: np.ndarray, k: int):
     """
     n = label.size
     fl = label[faces[:, 0]] if faces.shape[0] else np.zeros(0, np.int64)
-    code, first, mult = np.unique(
+    _, first, mult = np.unique(
         np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1) @ np.array([n, 1]),
         return_index=True,
         return_counts=True,

@@ -178,9 +178,9 @@ _CHART = np.array(
         for a in range(3)
     ]
 )  # (3, 2, 2, 2): f[iu, iv, it] per chart
-# local corner k = iu + 2 iv + 4 it of chart a -> the cell's corner index (one-hot)
-_LOCAL_TO_CORNER = np.eye(8, dtype=np.float32)[_CHART.transpose(0, 3, 2, 1).reshape(3, 8)]
-_CORNER_TO_LOCAL = np.argmax(_LOCAL_TO_CORNER, axis=1)  # (3, 8): corner j <- local k
+# local corner k = iu + 2 iv + 4 it of chart a is the cell's corner _CHART[a, iu, iv, it];
+# inverted per chart: the local corner of the cell's corner j
+_CORNER_TO_LOCAL = np.argsort(_CHART.transpose(0, 3, 2, 1).reshape(3, 8), axis=1)
 _STEP = np.eye(3, dtype=np.int32)  # grid offset of the t = 1 face of chart a
 
 
@@ -337,7 +337,7 @@ def _interior_grads(al, be, u, v, hh, oo, area, fp, params, cfg):
     # CPU is ~15x slower reducing a middle axis of a stacked (3, B, per, 8) array
     shape = (3, cfg.batches, cfg.per_region)
     d = jnp.stack([x.reshape(shape).mean(axis=-1) for x in terms], axis=-1)  # (3, B, 8)
-    # _LOCAL_TO_CORNER is a permutation per chart: static column picks, not a dot
+    # a permutation per chart: static column picks, not a one-hot dot
     # (XLA on CPU ran that small batched dot through a transposing copy)
     grads = sum(area[a] * d[a][:, _CORNER_TO_LOCAL[a]] for a in range(3))
     value = jnp.einsum("a,ab->b", area, h.reshape(shape).mean(axis=-1))
