@@ -116,8 +116,9 @@ def unit(bits):
     return (bits >> jnp.uint32(8)).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
+@jax.jit
 def seeds_from_key(key) -> jax.Array:
-    """Seed words drawn from a JAX key (one threefry call)."""
+    """Seed words drawn from a JAX key (one threefry call, one dispatch)."""
     return jax.random.bits(key, (N_SEEDS,), jnp.uint32)
 
 

@@ -481,6 +481,31 @@ def _chunks(cfg, arrays):
     return xs + (jnp.arange(nchunks, dtype=jnp.uint32),)
 
 
+def map_valid_chunks(fn, xs, valid):
+    """``jax.lax.map(fn, xs)`` over only the chunks up to the last valid cell.
+
+    ``xs`` are ``(nchunks, chunk, ...)`` arrays and ``valid`` the ``(nchunks *
+    chunk,)``-or-shorter cell mask; the outputs of the chunks after the last valid
+    cell are zeros, which is what ``fn`` gives for all-invalid chunks, so the
+    result equals ``lax.map``'s while a bucketed table's padding costs nothing. A
+    loop with a traced trip count: forward mode and ``vmap`` only, not reverse.
+    """
+    nchunks, chunk = xs[0].shape[:2]
+    last = jnp.max(jnp.where(valid, jnp.arange(valid.shape[0], dtype=jnp.int32) + 1, 0))
+    todo = (last + chunk - 1) // chunk
+    first = jax.tree_util.tree_map(lambda x: x[0], xs)
+    out = jax.eval_shape(fn, first)
+    init = jax.tree_util.tree_map(lambda o: jnp.zeros((nchunks,) + o.shape, o.dtype), out)
+
+    def body(i, acc):
+        y = fn(jax.tree_util.tree_map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, False), xs))
+        return jax.tree_util.tree_map(
+            lambda a, b: jax.lax.dynamic_update_index_in_dim(a, b, i, 0), acc, y
+        )
+
+    return jax.lax.fori_loop(0, todo, body, init)
+
+
 def corner_grads(seeds, corners, origin, size, level, valid, params, fp, cfg):
     """Per-batch estimates of d(value)/d(corners) (B, M, 8) (d/d level = -sum).
 
@@ -504,7 +529,7 @@ def corner_grads(seeds, corners, origin, size, level, valid, params, fp, cfg):
 
     m = corners.shape[0]
     xs = _chunks(cfg, (z, origin.astype(jnp.float32), size.astype(jnp.float32), valid, idx))
-    g, val, var = jax.lax.map(lambda x: fn(*x), xs)  # (nchunks, chunk, B, 8), ...
+    g, val, var = map_valid_chunks(lambda x: fn(*x), xs, valid)  # (nchunks, chunk, B, 8), ...
     g = g.reshape((-1,) + g.shape[2:])[:m]
     return jnp.moveaxis(g, 1, 0), jnp.sum(val, axis=0), jnp.sum(var)
 

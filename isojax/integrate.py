@@ -312,7 +312,7 @@ def _forward(st, seeds, corners, origin, size, level, valid, params):
         var = jnp.var(h, axis=1, ddof=1)
         return jnp.sum(area * mean), jnp.sum(area * area * var) / per_region
 
-    vals, vars_ = jax.lax.map(body, xs)
+    vals, vars_ = G.map_valid_chunks(body, xs, valid)
     return jnp.sum(vals), jnp.sum(vars_)
 
 
@@ -343,7 +343,9 @@ def integrate_grad(
     vol : Volume
     level : float
     n : int
-        Proposals for the value and, separately, for the gradient's interior term.
+        Interior proposals, shared by the value and the gradient: each (cell, chart)
+        region gets ``batches`` times a bucketed ``ceil(n / (3 cells batches))``
+        (``Estimate.n`` reports them), plus the crease samples of the gradient.
     f : callable, optional
         ``f(p, normal)``, or ``f(p, normal, params)`` when ``params`` is given.
     params : pytree of arrays, optional
@@ -355,8 +357,11 @@ def integrate_grad(
     Returns
     -------
     (Estimate, Gradient)
-        The value (as :func:`isojax.integrate`) and the gradient estimates. An
-        empty surface gives zeros.
+        The value and the gradient estimates. The value is
+        :func:`isojax.integrate`'s estimator on the gradient's own interior
+        proposals (so it is the integral whose gradient is reported, from the
+        same random numbers), with its standard error from the within-region
+        variances, as there. An empty surface gives zeros.
 
     >>> import jax, numpy as np, isojax
     >>> vol = isojax.examples.sphere(24, radius=0.3)
@@ -381,14 +386,13 @@ def _estimate_grad(key, vol, level, n, f, params, capacity, batches, crease=None
     rectangles) is biased; it is kept for the tests' negative control.
     """
     surf, cells = _bucketed(isosurface(vol, level, capacity=capacity))
-    est = integrate(key, surf, n, f, params=params)
     shape = vol.shape
     m = surf.num_slots
     if m == 0:
         z = jnp.zeros((), jnp.float32)
         zg = jnp.zeros(shape, jnp.float32)
         pz = None if params is None else jax.tree_util.tree_map(jnp.zeros_like, params)
-        return est, Gradient(zg, zg, z, z, pz, pz, batches)
+        return Estimate(z, z, jnp.zeros((), jnp.int32)), Gradient(zg, zg, z, z, pz, pz, batches)
     if not isinstance(surf.overflow, jax.core.Tracer) and bool(surf.overflow):
         raise ValueError("the isosurface table overflowed its capacity: rebuild it larger")
     fp, allp = G.hoist_closure(G.Integrand(f, params is not None), params)
@@ -397,11 +401,11 @@ def _estimate_grad(key, vol, level, n, f, params, capacity, batches, crease=None
     )
     cfg = G.make_config(m, per, batches=batches, crease=crease)
     seeds = seeds_from_key(derive(key, Salt.GRADIENT))
-    cells = _cells_on_grid(surf.origin, surf.size, vol)
-    gv, gvs, gl, gls, gp, gps = _integrate_grad(
+    grid = (jnp.asarray(vol.origin, jnp.float32), jnp.asarray(vol.spacing, jnp.float32))
+    value, var, gv, gvs, gl, gls, gp, gps = _integrate_grad(
         seeds,
         *_table(surf),
-        cells,
+        grid,
         allp,
         shape=shape,
         fp=fp,
@@ -409,42 +413,39 @@ def _estimate_grad(key, vol, level, n, f, params, capacity, batches, crease=None
         with_params=params is not None,
     )
     nan = jnp.where(surf.overflow, jnp.nan, 1.0)
+    count = jnp.sum(surf.valid, dtype=jnp.int32) * (3 * batches * per)
+    est = Estimate(value * nan, jnp.sqrt(var), count)
     gp, gps = (None, None) if params is None else (gp, gps)
     return est, Gradient(gv * nan, gvs * nan, gl * nan, gls * nan, gp, gps, batches)
 
 
-def _cells_on_grid(origin, size, vol: Volume):
+def _cells_on_grid(origin, grid, shape):
     """Grid index (i, j, k) of each cell's corner 0 (world origin and spacing are exact)."""
-    o = jnp.asarray(vol.origin, jnp.float32)
-    sp = jnp.asarray(vol.spacing, jnp.float32)
+    o, sp = grid
     idx = jnp.round((origin - o[None, :]) / sp[None, :]).astype(jnp.int32)
-    hi = jnp.asarray(np.asarray(vol.shape) - 2, jnp.int32)
-    return jnp.clip(idx, 0, hi[None, :])
+    return jnp.clip(idx, 0, jnp.asarray(np.asarray(shape) - 2, jnp.int32)[None, :])
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "fp", "cfg", "with_params"))
 def _integrate_grad(
-    seeds, corners, origin, size, level, valid, cells, allp, *, shape, fp, cfg, with_params
+    seeds, corners, origin, size, level, valid, grid, allp, *, shape, fp, cfg, with_params
 ):
-    g = G.corner_grads(seeds, corners, origin, size, level, valid, allp, fp, cfg)[0]  # (B, M, 8)
+    cells = _cells_on_grid(origin, grid, shape)
+    g, value_b, var = G.corner_grads(seeds, corners, origin, size, level, valid, allp, fp, cfg)
     nb = cfg.batches
     offs = np.array([(dx, dy, dz) for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
     pos = cells[:, None, :] + jnp.asarray(offs, jnp.int32)[None, :, :]  # (M, 8, 3)
     flat = (pos[..., 0] * shape[1] + pos[..., 1]) * shape[2] + pos[..., 2]
     size_ = shape[0] * shape[1] * shape[2]
-
-    def scatter(gb):
-        return jnp.zeros(size_, jnp.float32).at[flat.ravel()].add(gb.ravel())
-
+    # one scatter of rows of B (grid node, batch): XLA on CPU pays per scattered
+    # row, so this is ~3x faster than one scatter per batch
+    g = jax.lax.optimization_barrier(g)
+    rows = jnp.moveaxis(g, 0, -1).reshape(-1, nb)
+    per_batch = jnp.zeros((size_, nb), jnp.float32).at[flat.ravel()].add(rows)
     # two passes (mean, then squared deviations): no float32 cancellation
-    mean = scatter(jnp.mean(g, axis=0))
-
-    def step(acc, gb):
-        dev = scatter(gb) - mean
-        return acc + dev * dev, None
-
-    ss, _ = jax.lax.scan(step, jnp.zeros(size_, jnp.float32), g)
-    var = ss / (nb * (nb - 1))
+    mean = jnp.mean(per_batch, axis=1)
+    dev = per_batch - mean[:, None]
+    vars_ = jnp.sum(dev * dev, axis=1) / (nb * (nb - 1))
     gl_b = -jnp.sum(g, axis=(1, 2))
     gl = jnp.mean(gl_b)
     gls = jnp.std(gl_b, ddof=1) / np.sqrt(nb)
@@ -455,4 +456,5 @@ def _integrate_grad(
         )(allp)[0]
         gp = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), jac)
         gps = jax.tree_util.tree_map(lambda x: jnp.std(x, axis=0, ddof=1) / np.sqrt(nb), jac)
-    return mean.reshape(shape), jnp.sqrt(var).reshape(shape), gl, gls, gp, gps
+    value = jnp.mean(value_b)
+    return value, var, mean.reshape(shape), jnp.sqrt(vars_).reshape(shape), gl, gls, gp, gps

@@ -383,6 +383,28 @@ def test_plane_matches_closed_form(key):
     assert abs(np.mean(np.asarray(dc)) - d_c) < 4 * np.std(np.asarray(dc), ddof=1) / np.sqrt(8)
 
 
+def test_value_is_integrates_estimator_on_the_gradients_proposals(key):
+    """integrate_grad's value: integrate's own estimate from the gradient's seeds.
+
+    With n = 3 cells batches, each region has one proposal per batch; integrate
+    with 16 per region on the gradient's seeds draws the very same points.
+    """
+    from isojax._streams import Salt, derive
+
+    vol = isojax.examples.sphere(24, radius=0.3)
+    surf = isojax.isosurface(vol, 0.0)
+    n = 3 * surf.num_boundary_cells * 16
+    est, _ = isojax.integrate_grad(key, vol, 0.0, n)
+    same = isojax.integrate(derive(key, Salt.GRADIENT), surf, n)
+    assert int(est.n) == int(same.n) == n
+    np.testing.assert_allclose(float(est.value), float(same.value), rtol=1e-5)
+    np.testing.assert_allclose(float(est.stderr), float(same.stderr), rtol=1e-4)
+    # control: integrate on the caller's key draws other points
+    other = isojax.integrate(key, surf, n)
+    assert abs(float(other.value) - float(est.value)) > 1e-4 * float(est.value)
+    assert abs(float(other.value) - float(est.value)) < 5 * float(est.stderr)
+
+
 # --------------------------------------------------------------------------
 # bad input and degenerate data
 # --------------------------------------------------------------------------
