@@ -5,7 +5,7 @@ voxel is again a trilinear cell whose corner values are interpolated, so the
 proposal kernel never needs to know which it samples (docs/design.md §4). One
 gap-filling iteration throws darts into all live fragments (:func:`box_darts`,
 no region table: the fragments of one iteration have one size), then splits
-each into 8 (:func:`split`, or the compiled :func:`isojax._split.split_uniform`)
+each into 8 (:func:`split`, or the compiled :meth:`isojax._grid.GridPacking.split`)
 and keeps the children that meet the surface (exact corner test) and are not
 covered by one disk.
 """
@@ -109,7 +109,7 @@ def split(fr: Fragments, covered=None) -> Fragments:
 
     ``covered(org, size, nb) -> mask``, if given, drops covered children before
     their corner values are gathered (children inherit their parent's ``nb``):
-    the reference for the compiled :func:`isojax._split.split_uniform`.
+    the reference for the compiled :meth:`isojax._grid.GridPacking.split`.
     """
     g = grid27(fr.vals)
     lo, hi = window(g, np.minimum), window(g, np.maximum)

@@ -24,10 +24,11 @@ of the still-uncovered area, and a dart is accepted iff it conflicts with no
 earlier accepted sample. A batch of darts processed in proposal order is
 therefore *exactly* sequential dart throwing, and the result has the
 distribution of random sequential adsorption run to saturation. A batch is
-resolved without a Python loop over darts: conflicts with existing samples
-first, then a greedy independent set in proposal order among the survivors
-(a dart is accepted iff all its earlier conflicting darts are rejected; rounds
-of this rule decide the whole batch, and the result equals the sequential one).
+resolved in a compiled loop over darts (uniform radii), or without a Python loop
+over darts (adaptive): conflicts with existing samples first, then a greedy
+independent set in proposal order among the survivors (a dart is accepted iff
+all its earlier conflicting darts are rejected; rounds of this rule decide the
+whole batch, and the result equals the sequential one).
 
 **Conflicts.** Uniform: two samples conflict iff their distance is ``< r``, so the
 returned set has minimum distance ``>= r`` and, being maximal, covers the surface
@@ -41,9 +42,11 @@ Coordinates. The JAX proposal kernel runs in each fragment's local frame (its
 origin at 0) in float32, and the host adds the origin in float64, so fragments
 can shrink far below float32's resolution of world coordinates.
 
-Host stages: conflicts and covering queries use k-d trees (scipy); uniform
-gap filling splits fragments in one compiled loop (:mod:`isojax._split`,
-numba), bit-identical to the numpy :func:`_split` that adaptive sampling uses.
+Host stages: uniform radii keep their samples on a background grid
+(:mod:`isojax._grid`, numba): darts are thrown one by one, and covering tests and
+fragment splitting run in compiled loops. The adaptive rule (and a uniform
+radius too small for the grid's 21-bit cell indices) uses k-d trees per radius
+class (scipy) and the batch resolver below, with the numpy :func:`split`.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ from . import _kernels as K
 from . import _pipeline as pipe
 from ._gapfill import LANES, Fragments, box_darts, split, trilinear
 from ._info import Fractions
-from ._split import split_uniform
+from ._grid import GridPacking
 from ._streams import Salt, derive, seeds_from_key
 from ._validate import check_key, check_lam, check_radius, check_surface, ram_bytes
 from .sampling import DEFAULT_REGIONS, TableOptions, table_for
@@ -477,17 +480,19 @@ class _Run:
         )
         self.cells = np.flatnonzero(K.to_numpy(surf.valid))
         self.lam = lam if field is not None else 1.0
-        self.pack = _Packing(self.r_w, self.lam)
-        if fixed is not None and len(fixed) and field is None:
-            self.pack.points = np.asarray(fixed, np.float64).reshape(-1, 3)
-            self.pack.radii = np.full(self.pack.points.shape[0], self.r_w)
+        self.org = K.to_numpy(surf.origin).astype(np.float64)
+        self.size = K.to_numpy(surf.size).astype(np.float64)
+        fixed = np.zeros((0, 3)) if fixed is None or field is not None else fixed
+        fixed = np.asarray(fixed, np.float64).reshape(-1, 3)
+        self.pack = _packing(self.r_w, self.lam, self.org[self.cells], self.size[self.cells], fixed)
+        if fixed.shape[0]:
+            self.pack.points = fixed
+            self.pack.radii = np.full(fixed.shape[0], self.r_w)
         self.nfixed = self.pack.points.shape[0]
         self.counts = np.zeros(3, np.int64)  # out of cell, rejected, accepted by the sampler
         self.conflicts = 0
         self.start = 0  # next proposal number
         self.chunk = 1 << 16  # darts resolved at a time (set from the expected count)
-        self.org = K.to_numpy(surf.origin).astype(np.float64)
-        self.size = K.to_numpy(surf.size).astype(np.float64)
 
     def add(self, pts: np.ndarray, rad: np.ndarray) -> None:
         """Throw darts ``pts`` (world, in proposal order) with radii ``rad``."""
@@ -510,6 +515,16 @@ class _Run:
             return np.full(local.shape[0], self.r_w)
         t = local / fr.size[frag]
         return np.clip(trilinear(fr.rad[frag], t), self.r_w, self.lam * self.r_w)
+
+
+def _packing(r_w, lam, org, size, fixed):
+    """The background grid for uniform radii, else radius-class k-d trees."""
+    pts = np.concatenate([org, org + size, fixed]) if org.shape[0] + fixed.shape[0] else None
+    if lam == 1.0 and pts is not None:
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        if GridPacking.fits(r_w, lo, hi):
+            return GridPacking(r_w, _EPS, lo, hi)
+    return _Packing(r_w, lam)
 
 
 def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
@@ -587,7 +602,9 @@ def _initial_darts(run: _Run, table, pilot, expect: float) -> None:
 
 
 def _prune(run: _Run, fr: Fragments) -> Fragments:
-    """Drop the fragments one disk covers (uniform: look up their samples anew)."""
+    """Drop the fragments one disk covers."""
+    if isinstance(run.pack, GridPacking):
+        return run.pack.prune(fr)
     if fr.rad is not None:
         return fr.take(~run.pack.covered_all(fr.org, fr.size, fr.rlo()))
     fr = dataclasses.replace(fr, nb=run.pack.near(fr.org, fr.size))
@@ -596,11 +613,9 @@ def _prune(run: _Run, fr: Fragments) -> Fragments:
 
 def _split_live(run: _Run, fr: Fragments) -> Fragments:
     """Children that meet the surface and are not covered."""
-    if fr.rad is not None:
-        return _prune(run, split(fr))
-    lim = run.r_w * run.r_w * (1 - _EPS)
-    vals, org, size, nb, _ = split_uniform(fr.vals, fr.org, fr.size, fr.nb, run.pack.ext, lim)
-    return Fragments(org, size, vals, None, fr.depth + 1, nb)
+    if isinstance(run.pack, GridPacking):
+        return run.pack.split(fr)
+    return _prune(run, split(fr))
 
 
 def _gap_fill(run: _Run, weights: str, expect: float):

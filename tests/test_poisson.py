@@ -16,6 +16,7 @@ import isojax
 from isojax import _gapfill as GF
 from isojax import poisson as P
 from isojax import sizing
+from isojax._grid import GridPacking
 from isojax._pipeline import box_bounds
 
 P_MIN = 1e-4
@@ -254,23 +255,112 @@ def test_box_darts_are_uniform(scale):
         assert O.chi_square_p(np.bincount(order[reg], minlength=27), ref) < 1e-6
 
 
-def test_compiled_split_equals_numpy():
-    """The numba split (uniform gap filling) gives exactly the numpy split's fragments."""
-    from isojax._split import split_uniform
+def _brute_covered(pts, r):
+    """The one-disk covering test against every sample (``_Packing.covered``'s arithmetic)."""
 
+    def covered(org, size, nb=None):
+        half = 0.5 * size * (1 + 1e-7)
+        far = np.abs(pts[None, :, :] - (org + 0.5 * size)[:, None, :]) + half[:, None, :]
+        d2 = np.einsum("fkj,fkj->fk", far, far)
+        return np.any(d2 <= r * r * (1 - P._EPS), axis=1)
+
+    return covered
+
+
+def _grid(r, pts=None, lo=(0, 0, 0), hi=(1, 1, 1)):
+    g = GridPacking(r, P._EPS, np.asarray(lo, float), np.asarray(hi, float))
+    if pts is not None:
+        g.add(pts)
+    return g
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 400),
+    existing=st.integers(0, 40),
+    lattice=st.booleans(),
+)
+def test_grid_darts_equal_sequential(seed, n, existing, lattice):
+    """The background grid throws darts exactly as the brute-force sequential loop.
+
+    ``lattice``: darts on a lattice of spacing r, so that many pairs are at
+    distance exactly r (kept: not a conflict) or r (1 +- 1e-12), across cell borders.
+    """
+    rng = np.random.default_rng(seed)
+    r = 0.08
+    if lattice:
+        ijk = rng.integers(0, 12, (existing + n, 3))
+        jitter = rng.choice([0.0, 1e-12, -1e-12], size=(existing + n, 3))
+        pts = ijk * r * (1 + jitter) * np.array([1.0, 1.0, 0.2])
+    else:
+        pts = rng.random((existing + n, 3)) * np.array([1.0, 1.0, 0.2])
+    rad = np.full(existing + n, r)
+    ref = sequential_reference(pts, rad)
+    g = _grid(r)
+    g.points = pts[:0]
+    got = g.add(pts[:existing]) + g.add(pts[existing:])  # two batches, and a rehash
+    assert got == ref.size
+    np.testing.assert_array_equal(g.points, pts[ref])
+    # control: the order matters (a resolver that reorders darts would fail)
+    if ref.size < pts.shape[0] - 10:
+        assert not np.array_equal(_grid(r, pts[::-1]).points, pts[ref])
+
+
+def test_grid_fixed_points_and_box_limits():
+    """Fixed samples (a neighbouring chunk's) are kept as given, and darts respect them."""
+    rng = np.random.default_rng(3)
+    r = 0.05
+    fixed = rng.random((50, 3))  # they may conflict among themselves: kept as given
+    darts = rng.random((500, 3))
+    g = _grid(r)
+    g.points = fixed
+    g.add(darts)
+    kept = list(fixed)
+    for p in darts:  # sequential throwing with the fixed samples already in place
+        if not np.any(np.sum((np.asarray(kept) - p) ** 2, axis=1) < r * r * (1 + P._EPS)):
+            kept.append(p)
+    np.testing.assert_array_equal(g.points, np.asarray(kept))
+    assert GridPacking.fits(r, [0, 0, 0], [1, 1, 1])
+    assert not GridPacking.fits(1e-7, [0, 0, 0], [1, 1, 1])  # 21-bit cell indices
+    with pytest.raises(ValueError, match="too large"):
+        GridPacking(1e-7, P._EPS, np.zeros(3), np.ones(3))
+
+
+@pytest.mark.parametrize("box", [0.004, 0.03, 0.06])
+def test_grid_prune_and_split_equal_brute_force(box):
+    """The grid's covering tests decide as the test against every sample.
+
+    Boxes from far below r to about r (lists overflow at the largest size, and
+    the children then search the grid). The split equals the numpy split with the
+    brute-force covering test. Control: a test against the nearest sample only
+    (the k-d tree path's shortcut) keeps boxes that the grid drops.
+    """
     rng = np.random.default_rng(4)
     r = 0.1
-    pack = P._Packing(r, 1.0)
-    pack.add(rng.random((300, 3)), np.full(300, r))
-    org = rng.random((2000, 3))
-    size = np.full((2000, 3), 0.05)
-    vals = rng.normal(size=(2000, 8)) - 0.3
-    fr = GF.Fragments(org, size, vals, None, 3, pack.near(org, size))
-    want = GF.split(fr, pack.covered)
-    got = split_uniform(fr.vals, fr.org, fr.size, fr.nb, pack.ext, r * r * (1 - P._EPS))
-    assert want.n > 100 and want.n < 8 * fr.n
-    for a, b in zip((want.vals, want.org, want.size, want.nb), got[:4], strict=True):
+    g = _grid(r, rng.random((3000, 3)))  # a dense 3-D packing: some lists overflow
+    org = rng.random((4000, 3))
+    size = np.full((4000, 3), box) * rng.uniform(0.5, 1.5, 3)
+    vals = rng.normal(size=(4000, 8)) - 0.3
+    fr = GF.Fragments(org, size, vals, None, 3)
+    brute = _brute_covered(g.points, r)
+    pruned = g.prune(fr)
+    keep = ~brute(org, size)
+    assert 0 < keep.sum() < keep.size
+    for a, b in ((pruned.org, org[keep]), (pruned.size, size[keep]), (pruned.vals, vals[keep])):
         np.testing.assert_array_equal(a, b)
+    want = GF.split(GF.Fragments(org[keep], size[keep], vals[keep], None, 3), brute)
+    got = g.split(pruned)
+    assert want.n > 100
+    if box == 0.06:
+        assert np.any(pruned.nb[:, 0] == -2)
+    for a, b in zip((want.vals, want.org, want.size), (got.vals, got.org, got.size), strict=True):
+        np.testing.assert_array_equal(a, b)
+    nearest = cKDTree(g.points).query(org + 0.5 * size, k=1)[1][:, None]
+    near_only = P._Packing(r, 1.0)
+    near_only.points = g.points
+    if box == 0.03:  # tiny boxes: the nearest sample decides; large: none covers
+        assert np.sum(~near_only.covered(org, size, nearest)) > keep.sum()
 
 
 def test_covered_boxes_are_covered():

@@ -1,0 +1,364 @@
+"""Uniform Poisson-disk packing on a background grid (numba).
+
+The samples are hashed (open addressing) into cubic grid cells of edge ``2 r``;
+a cell lists its samples (a chain through ``nxt``). A query reads only the
+cells that its reach meets: 2 x 2 x 2 cells for a conflict check (reach ``r``),
+about 3 x 3 x 3 for a covering test. Two samples closer than ``r`` conflict,
+so a cell holds a few samples, and the work of a query is bounded whatever the
+voxel size or the number of samples. (Cells of edge ``r / sqrt(3)``, one
+sample each, would need 5 x 5 x 5 lookups per query; edges from ``r`` to ``3 r``
+were timed and ``2 r`` was fastest.) It replaces the k-d tree builds and
+queries of every gap-filling iteration:
+
+- :meth:`GridPacking.add` throws darts *one at a time in proposal order*: it is
+  sequential dart throwing itself, not a batch resolver;
+- :meth:`GridPacking.prune` drops the fragments that one disk covers, trying
+  *every* sample within reach (not a few nearest ones), and lists for each
+  fragment left the samples that may cover one of its children;
+- :meth:`GridPacking.split` splits fragments into the 8 children that meet the
+  surface and no listed disk covers, in one loop.
+
+The tests' arithmetic is that of :class:`isojax.poisson._Packing` (the same
+margins, the same order of operations), which the adaptive rule still uses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from ._gapfill import Fragments
+
+_EDGE = 2.0  # grid cell edge / r
+_MUL = np.uint64(0x9E3779B97F4A7C15)
+_EMPTY = -1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _key(i, j, k):
+    # 21 bits per axis, offset so that cells at negative indices stay distinct
+    return ((i + (1 << 20)) << 42) | ((j + (1 << 20)) << 21) | (k + (1 << 20))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _find(keys, key):
+    """Slot of ``key`` in the open-addressing table, or the empty slot it would take."""
+    mask = keys.shape[0] - 1
+    h = np.int64((np.uint64(key) * _MUL) >> np.uint64(40)) & mask
+    while keys[h] != _EMPTY and keys[h] != key:
+        h = (h + 1) & mask
+    return h
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cell(x, o, inv):
+    return int(math.floor((x - o) * inv))
+
+
+@numba.njit(cache=True, nogil=True)
+def _insert(keys, head, nxt, pts, n, p, o, inv):
+    i, j, k = _cell(p[0], o[0], inv), _cell(p[1], o[1], inv), _cell(p[2], o[2], inv)
+    key = _key(i, j, k)
+    s = _find(keys, key)
+    if keys[s] == _EMPTY:
+        keys[s] = key
+        head[s] = -1
+    pts[n, 0], pts[n, 1], pts[n, 2] = p[0], p[1], p[2]
+    nxt[n] = head[s]
+    head[s] = n
+
+
+@numba.njit(cache=True, nogil=True)
+def _rehash(keys, head, nxt, pts, n, o, inv):
+    keys[:] = _EMPTY
+    for q in range(n):
+        _insert(keys, head, nxt, pts, q, pts[q], o, inv)
+
+
+@numba.njit(cache=True, nogil=True)
+def _throw(cand, keys, head, nxt, pts, n, o, inv, lim):
+    """Sequential dart throwing: dart ``i`` is kept iff no sample (earlier darts
+    included) lies at squared distance ``< lim``. Returns the kept mask and ``n``."""
+    ok = np.zeros(cand.shape[0], np.bool_)
+    reach = math.sqrt(lim) * (1 + 1e-12)
+    for d in range(cand.shape[0]):
+        x, y, z = cand[d, 0], cand[d, 1], cand[d, 2]
+        free = True
+        for a in range(_cell(x - reach, o[0], inv), _cell(x + reach, o[0], inv) + 1):
+            for b in range(_cell(y - reach, o[1], inv), _cell(y + reach, o[1], inv) + 1):
+                for c in range(_cell(z - reach, o[2], inv), _cell(z + reach, o[2], inv) + 1):
+                    s = _find(keys, _key(a, b, c))
+                    if keys[s] == _EMPTY:
+                        continue
+                    q = head[s]
+                    while q >= 0:
+                        dx, dy, dz = x - pts[q, 0], y - pts[q, 1], z - pts[q, 2]
+                        if dx * dx + dy * dy + dz * dz < lim:
+                            free = False
+                            break
+                        q = nxt[q]
+                    if not free:
+                        break
+                if not free:
+                    break
+            if not free:
+                break
+        if free:
+            _insert(keys, head, nxt, pts, n, cand[d], o, inv)
+            ok[d] = True
+            n += 1
+    return ok, n
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _covers(keys, head, nxt, pts, o, inv, cx, cy, cz, hx, hy, hz, lim):
+    """Whether one sample covers the box of centre ``c`` and half-edges ``h``:
+    its farthest corner at squared distance ``<= lim``."""
+    r = math.sqrt(lim)
+    for a in range(_cell(cx - r, o[0], inv), _cell(cx + r, o[0], inv) + 1):
+        for b in range(_cell(cy - r, o[1], inv), _cell(cy + r, o[1], inv) + 1):
+            for c in range(_cell(cz - r, o[2], inv), _cell(cz + r, o[2], inv) + 1):
+                s = _find(keys, _key(a, b, c))
+                if keys[s] == _EMPTY:
+                    continue
+                q = head[s]
+                while q >= 0:
+                    fx = abs(pts[q, 0] - cx) + hx
+                    fy = abs(pts[q, 1] - cy) + hy
+                    fz = abs(pts[q, 2] - cz) + hz
+                    if fx * fx + fy * fy + fz * fz <= lim:
+                        return True
+                    q = nxt[q]
+    return False
+
+
+_K = 8  # samples listed per fragment for its children's covering tests
+
+
+@numba.njit(cache=True, nogil=True)
+def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
+    """The boxes no sample covers (their vals, org, size), and for each the samples
+    that may cover one of its children.
+
+    A child's centre is within ``|h| / 2`` of its parent's (``h`` the half-edges),
+    so a sample that covers a child is within ``r + |h| / 2`` of the parent's
+    centre: those are listed, up to :data:`_K` (``nb[i, 0] == -2``: more; the
+    children then search the grid).
+    """
+    f = org.shape[0]
+    out_v = np.empty((f, 8))
+    out_o = np.empty((f, 3))
+    out_s = np.empty((f, 3))
+    nb = np.full((f, _K), -1, np.int64)
+    r = math.sqrt(lim)
+    m = 0
+    for i in range(f):
+        h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
+        cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
+        hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
+        reach = r + 0.5 * math.sqrt(hx * hx + hy * hy + hz * hz)
+        reach2 = reach * reach
+        listed = 0
+        covered = False
+        for a in range(_cell(cx - reach, o[0], inv), _cell(cx + reach, o[0], inv) + 1):
+            for b in range(_cell(cy - reach, o[1], inv), _cell(cy + reach, o[1], inv) + 1):
+                for c in range(_cell(cz - reach, o[2], inv), _cell(cz + reach, o[2], inv) + 1):
+                    s = _find(keys, _key(a, b, c))
+                    if keys[s] == _EMPTY:
+                        continue
+                    q = head[s]
+                    while q >= 0:
+                        dx, dy, dz = abs(pts[q, 0] - cx), abs(pts[q, 1] - cy), abs(pts[q, 2] - cz)
+                        fx, fy, fz = dx + hx, dy + hy, dz + hz
+                        if fx * fx + fy * fy + fz * fz <= lim:
+                            covered = True
+                            break
+                        if dx * dx + dy * dy + dz * dz <= reach2:
+                            if listed < _K:
+                                nb[m, listed] = q
+                            listed += 1
+                        q = nxt[q]
+                    if covered:
+                        break
+                if covered:
+                    break
+            if covered:
+                break
+        if covered:
+            for j in range(_K):
+                nb[m, j] = -1
+            continue
+        if listed > _K:
+            nb[m, 0] = -2
+        out_v[m] = vals[i]
+        out_o[m] = org[i]
+        out_s[m] = size[i]
+        m += 1
+    return out_v[:m], out_o[:m], out_s[:m], nb[:m]
+
+
+@numba.njit(cache=True, nogil=True)
+def _split(vals, org, size, nb, keys, head, nxt, pts, o, inv, lim):
+    """Children of every fragment that meet the surface (exact corner test) and no
+    disk covers; as :func:`isojax._gapfill.split`, child by child. The covering
+    samples are looked for among the parent's listed ones (see :func:`_covered`)."""
+    f = vals.shape[0]
+    out_v = np.empty((8 * f, 8))
+    out_o = np.empty((8 * f, 3))
+    out_s = np.empty((8 * f, 3))
+    g = np.empty((3, 3, 3))
+    m = 0
+    for i in range(f):
+        for c in range(8):
+            g[2 * (c >> 2), 2 * ((c >> 1) & 1), 2 * (c & 1)] = vals[i, c]
+        for y in (0, 2):
+            for x in (0, 2):
+                g[1, y, x] = 0.5 * (g[0, y, x] + g[2, y, x])
+        for z in range(3):
+            for x in (0, 2):
+                g[z, 1, x] = 0.5 * (g[z, 0, x] + g[z, 2, x])
+        for z in range(3):
+            for y in range(3):
+                g[z, y, 1] = 0.5 * (g[z, y, 0] + g[z, y, 2])
+        h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
+        for ch in range(8):
+            ex, ey, ez = ch & 1, (ch >> 1) & 1, ch >> 2
+            lo, hi = np.inf, -np.inf
+            for c in range(8):
+                v = g[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)]
+                lo = min(lo, v)
+                hi = max(hi, v)
+            if not (lo <= 0.0 and hi >= 0.0) or (lo == 0.0 and hi == 0.0):
+                continue
+            o0, o1, o2 = org[i, 0] + h0 * ex, org[i, 1] + h1 * ey, org[i, 2] + h2 * ez
+            cx, cy, cz = o0 + 0.5 * h0, o1 + 0.5 * h1, o2 + 0.5 * h2
+            hx, hy, hz = 0.5 * h0 * (1 + 1e-7), 0.5 * h1 * (1 + 1e-7), 0.5 * h2 * (1 + 1e-7)
+            covered = False
+            if nb[i, 0] == -2:
+                covered = _covers(keys, head, nxt, pts, o, inv, cx, cy, cz, hx, hy, hz, lim)
+            else:
+                for j in range(_K):
+                    q = nb[i, j]
+                    if q < 0:
+                        break
+                    fx = abs(pts[q, 0] - cx) + hx
+                    fy = abs(pts[q, 1] - cy) + hy
+                    fz = abs(pts[q, 2] - cz) + hz
+                    if fx * fx + fy * fy + fz * fz <= lim:
+                        covered = True
+                        break
+            if covered:
+                continue
+            for c in range(8):
+                out_v[m, c] = g[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)]
+            out_o[m, 0], out_o[m, 1], out_o[m, 2] = o0, o1, o2
+            out_s[m, 0], out_s[m, 1], out_s[m, 2] = h0, h1, h2
+            m += 1
+    return out_v[:m], out_o[:m], out_s[:m]
+
+
+class GridPacking:
+    """Accepted samples of a uniform Poisson-disk set (radius ``r``), on a grid.
+
+    The samples are kept in acceptance order; ``points`` and ``radii`` are views
+    in the interface of :class:`isojax.poisson._Packing`.
+    """
+
+    def __init__(self, r: float, eps: float, lo, hi):
+        """Samples will lie in the box ``[lo, hi]`` (world)."""
+        self.r = float(r)
+        self.origin = np.asarray(lo, np.float64) - 2 * self.r
+        if not self.fits(r, lo, hi):
+            raise ValueError("the box is too large for a grid of cells of edge r")
+        # cells of edge 2 r: a conflicting sample (d^2 < r^2 (1 + eps)) is in a
+        # neighbouring cell, rounding of the cell index included; larger cells hold
+        # more samples but are fewer per query (2 r was fastest, from r to 3 r)
+        self.inv = 1.0 / (_EDGE * self.r)
+        self.conflict = self.r * self.r * (1 + eps)  # d^2 < this: conflict
+        self.cover = self.r * self.r * (1 - eps)  # farthest corner d^2 <= this: covered
+        self.n = 0
+        self._pts = np.empty((0, 3))
+        self._nxt = np.empty(0, np.int64)
+        self._keys = np.full(16, _EMPTY, np.int64)
+        self._head = np.empty(16, np.int64)
+
+    @staticmethod
+    def fits(r, lo, hi) -> bool:
+        """Whether cell indices of the box stay within the 21 bits of a key."""
+        ext = (np.asarray(hi, np.float64) - np.asarray(lo, np.float64)) / r + 8
+        return bool(np.all(np.isfinite(ext)) and np.all(ext < (1 << 20)))
+
+    @property
+    def points(self) -> np.ndarray:
+        return self._pts[: self.n]
+
+    @points.setter
+    def points(self, pts) -> None:
+        """Replace the samples (e.g. fixed ones) without conflict checks."""
+        pts = np.ascontiguousarray(pts, np.float64).reshape(-1, 3)
+        self.n = 0
+        self._reserve(pts.shape[0])
+        self._pts[: pts.shape[0]] = pts
+        self.n = pts.shape[0]
+        _rehash(self._keys, self._head, self._nxt, self._pts, self.n, self.origin, self.inv)
+
+    @property
+    def radii(self) -> np.ndarray:
+        return np.full(self.n, self.r)
+
+    @radii.setter
+    def radii(self, value) -> None:  # uniform: the radius is r
+        pass
+
+    def _reserve(self, extra: int) -> None:
+        need = self.n + extra
+        if need > self._pts.shape[0]:
+            cap = max(need, 2 * self._pts.shape[0], 1024)
+            pts = np.empty((cap, 3))
+            pts[: self.n] = self._pts[: self.n]
+            nxt = np.empty(cap, np.int64)
+            nxt[: self.n] = self._nxt[: self.n]
+            self._pts, self._nxt = pts, nxt
+        if 2 * need > self._keys.shape[0]:  # load factor <= 1/2 (cells <= samples)
+            size = 1 << max(4, (4 * need - 1).bit_length())
+            self._keys = np.empty(size, np.int64)
+            self._head = np.empty(size, np.int64)
+            _rehash(self._keys, self._head, self._nxt, self._pts, self.n, self.origin, self.inv)
+
+    def add(self, cand: np.ndarray, crad=None, chunk=None) -> int:
+        """Throw darts ``cand`` (k, 3) in order; return the number accepted."""
+        cand = np.ascontiguousarray(cand, np.float64).reshape(-1, 3)
+        self._reserve(cand.shape[0])
+        before = self.n
+        _, self.n = _throw(
+            cand,
+            self._keys,
+            self._head,
+            self._nxt,
+            self._pts,
+            self.n,
+            self.origin,
+            self.inv,
+            self.conflict,
+        )
+        return self.n - before
+
+    def _state(self):
+        return self._keys, self._head, self._nxt, self._pts, self.origin, self.inv, self.cover
+
+    def prune(self, fr: Fragments) -> Fragments:
+        """The fragments no sample covers, each with its list for :meth:`split`."""
+        vals, org, size, nb = _covered(fr.vals, fr.org, fr.size, *self._state())
+        return Fragments(org, size, vals, None, fr.depth, nb)
+
+    def split(self, fr: Fragments) -> Fragments:
+        """The children of pruned fragments that meet the surface and no disk covers.
+
+        Only the samples accepted before :meth:`prune` listed them are tried: a
+        child that a later sample covers is kept (conservative, never wrong) and
+        dropped by the next prune.
+        """
+        vals, org, size = _split(fr.vals, fr.org, fr.size, fr.nb, *self._state())
+        return Fragments(org, size, vals, None, fr.depth + 1)
