@@ -14,6 +14,11 @@ one process and on the same surface:
    radius ``r * surf.scale`` (timed with and without marching cubes), and Open3D
    ``sample_points_poisson_disk`` asked for isojax's point count. A peer that
    cannot be imported is skipped with a printed line.
+4. For inputs read from a file: end to end in fresh processes (what a user at
+   the shell waits for, persistent caches warm from one earlier run),
+   ``isojax poisson-disk FILE`` against marching cubes + pymeshlab
+   (``_mc_pymeshlab.py``: pynrrd, scikit-image, pymeshlab), each from reading
+   the file to writing the points, best of ``--repeat``.
 
 Every method's result is measured the same way: the point count, the minimum
 pairwise distance / r (cKDTree), and the coverage radius / r, the largest distance
@@ -23,7 +28,7 @@ from ``--test-points`` unbiased isojax surface points to the nearest sample
 
 Usage::
 
-    python benchmarks/poisson_disk.py             # torus 256^3, headsq, bunny; r = 0.008, 0.005
+    python benchmarks/poisson_disk.py             # torus 256^3, headsq, bunny; r = 0.02 .. 0.005
     python benchmarks/poisson_disk.py --quick     # torus 128^3, headsq; r = 0.016, 0.01
     python benchmarks/poisson_disk.py --inputs headsq --radii 0.01 --repeat 2 --out pd.json
 """
@@ -34,6 +39,7 @@ import argparse
 import datetime
 import importlib
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -51,7 +57,7 @@ INPUTS = {
     "headsq": ("headsq.nrrd", 500.0),
     "bunny": ("bunny_ct_half.nrrd", 1000.0),
 }
-RADII = (0.008, 0.005)
+RADII = (0.02, 0.012, 0.008, 0.005)
 PEERS = ("pymeshlab", "open3d")
 QUICK_INPUTS = ("torus256", "headsq")
 QUICK_RADII = (0.016, 0.01)
@@ -59,13 +65,15 @@ QUICK_RADII = (0.016, 0.01)
 #: Targets of the issue.
 TARGET_RATE = 100e3  # points / s to verified maximality
 TARGET_RATIO = 2.0  # x pymeshlab points / s
+TARGET_E2E = 2.0  # isojax poisson-disk / (marching cubes + pymeshlab), fresh processes
 
 
 # --------------------------------------------------------------------------- helpers
 
 
 def load_inputs(names, quick):
-    """Yield (name, volume, level) for the chosen inputs; skip absent data with a line."""
+    """Yield (name, volume, level, file or None) for the chosen inputs; skip absent data
+    with a line."""
     import isojax
 
     for name in names:
@@ -75,7 +83,7 @@ def load_inputs(names, quick):
             label = f"torus{n}"
             t, vol = timed(lambda n=n: isojax.examples.torus(n))
             print(f"[{label}] isojax.examples.torus({n}) built in {t:.2f} s")
-            yield label, vol, level
+            yield label, vol, level, None
             continue
         file = DATA / path
         if not file.exists():
@@ -83,7 +91,7 @@ def load_inputs(names, quick):
             continue
         t, vol = timed(lambda file=file: isojax.load(file))
         print(f"[{name}] loaded {file.name} {list(vol.shape)} in {t:.2f} s")
-        yield name, vol, level
+        yield name, vol, level, file
 
 
 def min_distance(points) -> float:
@@ -236,10 +244,37 @@ def bench_open3d(o3d, mesh, count, repeat, tester, t_mc):
     return peer_row("open3d", pts, t_best, t_mc, tester)
 
 
+def bench_e2e(file, level, r, r_w, repeat):
+    """Fresh processes from the shell, best of ``repeat`` after one warm-up run each
+    (persistent caches warm): ``isojax poisson-disk`` against marching cubes +
+    pymeshlab (``_mc_pymeshlab.py``), each from reading the file to writing points."""
+    import subprocess
+    import tempfile
+
+    here = Path(__file__).resolve().parent
+    with tempfile.TemporaryDirectory() as tmp:
+        cmds = {
+            "isojax": [sys.executable, "-m", "isojax", "poisson-disk", str(file), "--level",
+                       repr(level), "-r", repr(r), "-o", f"{tmp}/iso.npz", "-q"],
+            "pymeshlab": [sys.executable, str(here / "_mc_pymeshlab.py"), str(file),
+                          repr(level), repr(r_w), f"{tmp}/pml.npz"],
+        }  # fmt: skip
+        out = {}
+        for name, cmd in cmds.items():
+            subprocess.run(cmd, check=True, capture_output=True)  # warm-up (caches)
+            best = math.inf
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                subprocess.run(cmd, check=True, capture_output=True)
+                best = min(best, time.perf_counter() - t0)
+            out[name] = best
+    return out
+
+
 # --------------------------------------------------------------------------- one input
 
 
-def run_input(label, vol, level, radii, repeat, n_test, peers):
+def run_input(label, vol, level, radii, repeat, n_test, peers, file=None):
     import isojax
 
     load_before = loadavg()
@@ -281,7 +316,11 @@ def run_input(label, vol, level, radii, repeat, n_test, peers):
             iso["x_pymeshlab_with_prep"] = (iso["points"] / (iso["best_s"] + t_surf)) / pml[
                 "points_per_s_with_mc"
             ]
-        runs.append({"radius": r, "radius_world": r * surf.scale, "rows": rows})
+        run = {"radius": r, "radius_world": r * surf.scale, "rows": rows}
+        if file is not None and "pymeshlab" in peers:
+            run["e2e_s"] = bench_e2e(file, level, r, r * surf.scale, repeat)
+            print(f"[{label} r={r:g}] end to end, fresh processes: {run['e2e_s']}", flush=True)
+        runs.append(run)
     return {
         "shape": list(vol.shape),
         "spacing": [float(x) for x in vol.spacing],
@@ -355,6 +394,13 @@ def print_table(label, res, repeat, n_test, first_label, skipped):
                 f"  isojax / pymeshlab points/s: {iso['x_pymeshlab']:.3f}x "
                 f"(with prep: {iso['x_pymeshlab_with_prep']:.3f}x)"
             )
+        if "e2e_s" in run:
+            e = run["e2e_s"]
+            print(
+                f"  end to end in a fresh process (file to points, caches warm): isojax "
+                f"{e['isojax']:.2f} s, marching cubes + pymeshlab {e['pymeshlab']:.2f} s: "
+                f"{e['isojax'] / e['pymeshlab']:.2f}x  [target <= {TARGET_E2E:g}x]"
+            )
         print(
             f"  targets: >= {TARGET_RATE / 1e3:.0f}k points/s to verified maximality: "
             f"{yes(iso['verified'] and iso['points_per_s'] >= TARGET_RATE)} "
@@ -419,8 +465,10 @@ def main(argv=None):
 
     results = {}
     t0 = time.perf_counter()
-    for label, vol, level in load_inputs(inputs, args.quick):
-        results[label] = run_input(label, vol, level, radii, args.repeat, args.test_points, peers)
+    for label, vol, level, file in load_inputs(inputs, args.quick):
+        results[label] = run_input(
+            label, vol, level, radii, args.repeat, args.test_points, peers, file
+        )
     first = next(iter(results), None)
 
     def first_label(label, r):

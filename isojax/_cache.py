@@ -16,8 +16,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     Most of a short run is compilation (seconds per kernel on a small machine); with
     the cache, a later process loads them instead. ``path`` defaults to
     ``~/.cache/isojax/jax``. Sets ``jax_compilation_cache_dir`` and caches every
-    kernel that took at least 0.2 s to compile: the same options as the ``isojax``
-    command line. Returns the folder, or None if it cannot be created (an
+    kernel, however quick its compile (a fresh process loads about 20 of them):
+    the same options as the ``isojax`` command line. Returns the folder, or None if it cannot be created (an
     unwritable home only costs compile time).
 
     Call it once, before the first computation, e.g. ``isojax.enable_compilation_cache()``
@@ -31,5 +31,5 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder

@@ -170,7 +170,7 @@ def test_enable_compilation_cache_sets_the_cli_options(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     path, cache_dir, min_time = out.stdout.split()
-    assert path == cache_dir == str(tmp_path / "c") and float(min_time) == 0.2
+    assert path == cache_dir == str(tmp_path / "c") and float(min_time) == 0.0
     assert (tmp_path / "c").is_dir()
     # and importing isojax alone sets nothing
     out = subprocess.run(
