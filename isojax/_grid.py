@@ -1,9 +1,11 @@
-"""Uniform Poisson-disk packing on a background grid (numba).
+"""Poisson-disk packing on a background grid (numba), uniform or adaptive.
 
 The samples are hashed (open addressing) into cubic grid cells of edge ``2 r``;
 a cell lists its samples (a chain through ``nxt``). A query reads only the
 cells that its reach meets: 2 x 2 x 2 cells for a conflict check (reach ``r``),
-about 3 x 3 x 3 for a covering test. Two samples closer than ``r`` conflict,
+about 3 x 3 x 3 for a covering test. Adaptive radii (in ``[r, lam r]``) are
+grouped into classes ``[r 2^c, r 2^(c+1))``, each on its own grid of cells of
+edge twice its largest radius, so that a query reads a few cells per class. Two samples closer than ``r`` conflict,
 so a cell holds a few samples, and the work of a query is bounded whatever the
 voxel size or the number of samples. (Cells of edge ``r / sqrt(3)``, one
 sample each, would need 5 x 5 x 5 lookups per query; edges from ``r`` to ``3 r``
@@ -19,7 +21,8 @@ queries of every gap-filling iteration:
   surface and no listed disk covers, in one loop.
 
 The tests' arithmetic is that of :class:`isojax.poisson._Packing` (the same
-margins, the same order of operations), which the adaptive rule still uses.
+margins, the same order of operations), the k-d tree fallback for boxes too
+large for the grid's keys.
 """
 
 from __future__ import annotations
@@ -31,15 +34,15 @@ import numpy as np
 
 from ._gapfill import Fragments
 
-_EDGE = 2.0  # grid cell edge / r
+_EDGE = 2.0  # grid cell edge / the class's largest radius
 _MUL = np.uint64(0x9E3779B97F4A7C15)
 _EMPTY = -1
+_OFF = 1 << 19  # cell index offset: 20 bits per axis, the radius class above them
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _key(i, j, k):
-    # 21 bits per axis, offset so that cells at negative indices stay distinct
-    return ((i + (1 << 20)) << 42) | ((j + (1 << 20)) << 21) | (k + (1 << 20))
+def _key(cls, i, j, k):
+    return (cls << 60) | ((i + _OFF) << 40) | ((j + _OFF) << 20) | (k + _OFF)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -58,47 +61,56 @@ def _cell(x, o, inv):
 
 
 @numba.njit(cache=True, nogil=True)
-def _insert(keys, head, nxt, pts, n, p, o, inv):
-    i, j, k = _cell(p[0], o[0], inv), _cell(p[1], o[1], inv), _cell(p[2], o[2], inv)
-    key = _key(i, j, k)
+def _insert(keys, head, nxt, pts, cls, q, o, inv):
+    """Put sample ``q`` (its point and class already stored) into its cell."""
+    c = cls[q]
+    iv = inv[c]
+    key = _key(c, _cell(pts[q, 0], o[0], iv), _cell(pts[q, 1], o[1], iv), _cell(pts[q, 2], o[2], iv))
     s = _find(keys, key)
     if keys[s] == _EMPTY:
         keys[s] = key
         head[s] = -1
-    pts[n, 0], pts[n, 1], pts[n, 2] = p[0], p[1], p[2]
-    nxt[n] = head[s]
-    head[s] = n
+    nxt[q] = head[s]
+    head[s] = q
 
 
 @numba.njit(cache=True, nogil=True)
-def _rehash(keys, head, nxt, pts, n, o, inv):
+def _rehash(keys, head, nxt, pts, cls, n, o, inv):
     keys[:] = _EMPTY
     for q in range(n):
-        _insert(keys, head, nxt, pts, q, pts[q], o, inv)
+        _insert(keys, head, nxt, pts, cls, q, o, inv)
 
 
 @numba.njit(cache=True, nogil=True)
-def _throw(cand, keys, head, nxt, pts, n, o, inv, lim):
-    """Sequential dart throwing: dart ``i`` is kept iff no sample (earlier darts
-    included) lies at squared distance ``< lim``. Returns the kept mask and ``n``."""
-    ok = np.zeros(cand.shape[0], np.bool_)
-    reach = math.sqrt(lim) * (1 + 1e-12)
+def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, eps):
+    """Sequential dart throwing: dart ``d`` is kept iff no sample ``q`` (earlier darts
+    included) has ``|d - q|^2 < max(r_d, r_q)^2 (1 + eps)``. Returns the new ``n``.
+
+    Class ``c`` holds radii up to ``upper[c]``, so its samples that can conflict
+    with ``d`` lie within ``max(r_d, upper[c])``: only those cells are read.
+    """
     for d in range(cand.shape[0]):
-        x, y, z = cand[d, 0], cand[d, 1], cand[d, 2]
+        x, y, z, rp = cand[d, 0], cand[d, 1], cand[d, 2], crad[d]
         free = True
-        for a in range(_cell(x - reach, o[0], inv), _cell(x + reach, o[0], inv) + 1):
-            for b in range(_cell(y - reach, o[1], inv), _cell(y + reach, o[1], inv) + 1):
-                for c in range(_cell(z - reach, o[2], inv), _cell(z + reach, o[2], inv) + 1):
-                    s = _find(keys, _key(a, b, c))
-                    if keys[s] == _EMPTY:
-                        continue
-                    q = head[s]
-                    while q >= 0:
-                        dx, dy, dz = x - pts[q, 0], y - pts[q, 1], z - pts[q, 2]
-                        if dx * dx + dy * dy + dz * dz < lim:
-                            free = False
+        for k in range(upper.shape[0]):
+            iv = inv[k]
+            reach = max(rp, upper[k]) * (1 + eps)
+            for a in range(_cell(x - reach, o[0], iv), _cell(x + reach, o[0], iv) + 1):
+                for b in range(_cell(y - reach, o[1], iv), _cell(y + reach, o[1], iv) + 1):
+                    for c in range(_cell(z - reach, o[2], iv), _cell(z + reach, o[2], iv) + 1):
+                        s = _find(keys, _key(k, a, b, c))
+                        if keys[s] == _EMPTY:
+                            continue
+                        q = head[s]
+                        while q >= 0:
+                            dx, dy, dz = x - pts[q, 0], y - pts[q, 1], z - pts[q, 2]
+                            m = max(rp, rad[q])
+                            if dx * dx + dy * dy + dz * dz < m * m * (1 + eps):
+                                free = False
+                                break
+                            q = nxt[q]
+                        if not free:
                             break
-                        q = nxt[q]
                     if not free:
                         break
                 if not free:
@@ -106,21 +118,63 @@ def _throw(cand, keys, head, nxt, pts, n, o, inv, lim):
             if not free:
                 break
         if free:
-            _insert(keys, head, nxt, pts, n, cand[d], o, inv)
-            ok[d] = True
+            pts[n, 0], pts[n, 1], pts[n, 2] = x, y, z
+            rad[n] = rp
+            cls[n] = ccls[d]
+            _insert(keys, head, nxt, pts, cls, n, o, inv)
             n += 1
-    return ok, n
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _covered_radii(org, size, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
+    """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
+    box corner is within ``max(r_q, rlo)`` (``rlo`` the box's smallest radius)."""
+    f = org.shape[0]
+    out = np.zeros(f, np.bool_)
+    for i in range(f):
+        h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
+        cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
+        hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
+        for k in range(upper.shape[0]):
+            iv = inv[k]
+            reach = max(upper[k], rlo[i])
+            for a in range(_cell(cx - reach, o[0], iv), _cell(cx + reach, o[0], iv) + 1):
+                for b in range(_cell(cy - reach, o[1], iv), _cell(cy + reach, o[1], iv) + 1):
+                    for c in range(_cell(cz - reach, o[2], iv), _cell(cz + reach, o[2], iv) + 1):
+                        s = _find(keys, _key(k, a, b, c))
+                        if keys[s] == _EMPTY:
+                            continue
+                        q = head[s]
+                        while q >= 0:
+                            fx = abs(pts[q, 0] - cx) + hx
+                            fy = abs(pts[q, 1] - cy) + hy
+                            fz = abs(pts[q, 2] - cz) + hz
+                            m = max(rad[q], rlo[i])
+                            if fx * fx + fy * fy + fz * fz <= m * m * (1 - eps):
+                                out[i] = True
+                                break
+                            q = nxt[q]
+                        if out[i]:
+                            break
+                    if out[i]:
+                        break
+                if out[i]:
+                    break
+            if out[i]:
+                break
+    return out
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _covers(keys, head, nxt, pts, o, inv, cx, cy, cz, hx, hy, hz, lim):
-    """Whether one sample covers the box of centre ``c`` and half-edges ``h``:
-    its farthest corner at squared distance ``<= lim``."""
+    """Whether one sample (uniform radius) covers the box of centre ``c`` and
+    half-edges ``h``: its farthest corner at squared distance ``<= lim``."""
     r = math.sqrt(lim)
     for a in range(_cell(cx - r, o[0], inv), _cell(cx + r, o[0], inv) + 1):
         for b in range(_cell(cy - r, o[1], inv), _cell(cy + r, o[1], inv) + 1):
             for c in range(_cell(cz - r, o[2], inv), _cell(cz + r, o[2], inv) + 1):
-                s = _find(keys, _key(a, b, c))
+                s = _find(keys, _key(0, a, b, c))
                 if keys[s] == _EMPTY:
                     continue
                 q = head[s]
@@ -165,7 +219,7 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
         for a in range(_cell(cx - reach, o[0], inv), _cell(cx + reach, o[0], inv) + 1):
             for b in range(_cell(cy - reach, o[1], inv), _cell(cy + reach, o[1], inv) + 1):
                 for c in range(_cell(cz - reach, o[2], inv), _cell(cz + reach, o[2], inv) + 1):
-                    s = _find(keys, _key(a, b, c))
+                    s = _find(keys, _key(0, a, b, c))
                     if keys[s] == _EMPTY:
                         continue
                     q = head[s]
@@ -260,35 +314,47 @@ def _split(vals, org, size, nb, keys, head, nxt, pts, o, inv, lim):
 
 
 class GridPacking:
-    """Accepted samples of a uniform Poisson-disk set (radius ``r``), on a grid.
+    """Accepted samples of a Poisson-disk set on a grid, uniform or adaptive.
 
-    The samples are kept in acceptance order; ``points`` and ``radii`` are views
-    in the interface of :class:`isojax.poisson._Packing`.
+    Radii lie in ``[r, lam r]``; they are grouped into classes ``[r 2^c, r 2^(c+1))``
+    as :class:`isojax.poisson._Packing` does, each class on its own grid of cells of
+    edge twice its largest radius (one hash table, the class in the key). The
+    samples are kept in acceptance order.
     """
 
-    def __init__(self, r: float, eps: float, lo, hi):
+    def __init__(self, r: float, eps: float, lo, hi, lam: float = 1.0):
         """Samples will lie in the box ``[lo, hi]`` (world)."""
-        self.r = float(r)
-        self.origin = np.asarray(lo, np.float64) - 2 * self.r
+        self.r, self.lam, self.eps = float(r), float(lam), float(eps)
         if not self.fits(r, lo, hi):
-            raise ValueError("the box is too large for a grid of cells of edge r")
-        # cells of edge 2 r: a conflicting sample (d^2 < r^2 (1 + eps)) is in a
-        # neighbouring cell, rounding of the cell index included; larger cells hold
-        # more samples but are fewer per query (2 r was fastest, from r to 3 r)
-        self.inv = 1.0 / (_EDGE * self.r)
-        self.conflict = self.r * self.r * (1 + eps)  # d^2 < this: conflict
-        self.cover = self.r * self.r * (1 - eps)  # farthest corner d^2 <= this: covered
+            raise ValueError("the box is too large for a grid of cells of edge 2 r")
+        self.origin = np.asarray(lo, np.float64) - 2 * self.r
+        nclass = max(1, math.ceil(math.log2(lam) - 1e-12)) if lam > 1 else 1
+        self.upper = np.array(
+            [self.r * (lam if c == nclass - 1 else 2.0 ** (c + 1)) for c in range(nclass)]
+        )
+        self.inv = 1.0 / (_EDGE * self.upper)
+        self.cover = self.r * self.r * (1 - eps)  # uniform: farthest corner d^2 <= this
         self.n = 0
         self._pts = np.empty((0, 3))
+        self._rad = np.empty(0)
+        self._cls = np.empty(0, np.int64)
         self._nxt = np.empty(0, np.int64)
         self._keys = np.full(16, _EMPTY, np.int64)
         self._head = np.empty(16, np.int64)
 
     @staticmethod
     def fits(r, lo, hi) -> bool:
-        """Whether cell indices of the box stay within the 21 bits of a key."""
-        ext = (np.asarray(hi, np.float64) - np.asarray(lo, np.float64)) / r + 8
-        return bool(np.all(np.isfinite(ext)) and np.all(ext < (1 << 20)))
+        """Whether the box's cell indices stay within the 20 bits per axis of a key."""
+        ext = (np.asarray(hi, np.float64) - np.asarray(lo, np.float64)) / (_EDGE * r) + 8
+        return bool(np.all(np.isfinite(ext)) and np.all(ext < _OFF))
+
+    @property
+    def uniform(self) -> bool:
+        return self.upper.shape[0] == 1 and self.lam == 1.0
+
+    def classes(self, radii: np.ndarray) -> np.ndarray:
+        c = np.floor(np.log2(np.maximum(radii / self.r, 1.0))).astype(np.int64)
+        return np.minimum(c, self.upper.shape[0] - 1)
 
     @property
     def points(self) -> np.ndarray:
@@ -296,69 +362,84 @@ class GridPacking:
 
     @points.setter
     def points(self, pts) -> None:
-        """Replace the samples (e.g. fixed ones) without conflict checks."""
+        """Replace the samples (fixed ones, radius r) without conflict checks."""
         pts = np.ascontiguousarray(pts, np.float64).reshape(-1, 3)
         self.n = 0
         self._reserve(pts.shape[0])
-        self._pts[: pts.shape[0]] = pts
         self.n = pts.shape[0]
-        _rehash(self._keys, self._head, self._nxt, self._pts, self.n, self.origin, self.inv)
+        self._pts[: self.n], self._rad[: self.n], self._cls[: self.n] = pts, self.r, 0
+        self._rehash()
 
     @property
     def radii(self) -> np.ndarray:
-        return np.full(self.n, self.r)
+        return self._rad[: self.n]
 
     @radii.setter
-    def radii(self, value) -> None:  # uniform: the radius is r
-        pass
+    def radii(self, value) -> None:
+        if not np.all(np.asarray(value) == self.r) or np.shape(value) != (self.n,):
+            raise ValueError("fixed samples have the radius r")
+
+    def _state(self):
+        return self._keys, self._head, self._nxt, self._pts
+
+    def _rehash(self) -> None:
+        _rehash(*self._state(), self._cls, self.n, self.origin, self.inv)
 
     def _reserve(self, extra: int) -> None:
         need = self.n + extra
         if need > self._pts.shape[0]:
             cap = max(need, 2 * self._pts.shape[0], 1024)
-            pts = np.empty((cap, 3))
-            pts[: self.n] = self._pts[: self.n]
-            nxt = np.empty(cap, np.int64)
-            nxt[: self.n] = self._nxt[: self.n]
-            self._pts, self._nxt = pts, nxt
+            for name, shape, dtype in (
+                ("_pts", (cap, 3), np.float64),
+                ("_rad", (cap,), np.float64),
+                ("_cls", (cap,), np.int64),
+                ("_nxt", (cap,), np.int64),
+            ):
+                new = np.empty(shape, dtype)
+                new[: self.n] = getattr(self, name)[: self.n]
+                setattr(self, name, new)
         if 2 * need > self._keys.shape[0]:  # load factor <= 1/2 (cells <= samples)
             size = 1 << max(4, (4 * need - 1).bit_length())
             self._keys = np.empty(size, np.int64)
             self._head = np.empty(size, np.int64)
-            _rehash(self._keys, self._head, self._nxt, self._pts, self.n, self.origin, self.inv)
+            self._rehash()
 
     def add(self, cand: np.ndarray, crad=None, chunk=None) -> int:
-        """Throw darts ``cand`` (k, 3) in order; return the number accepted."""
+        """Throw darts ``cand`` (k, 3) with radii ``crad`` (default r) in order; return
+        the number accepted. ``chunk`` is ignored (the loop is sequential)."""
         cand = np.ascontiguousarray(cand, np.float64).reshape(-1, 3)
+        crad = np.full(cand.shape[0], self.r) if crad is None else np.asarray(crad, np.float64)
         self._reserve(cand.shape[0])
         before = self.n
-        _, self.n = _throw(
-            cand,
-            self._keys,
-            self._head,
-            self._nxt,
-            self._pts,
-            self.n,
-            self.origin,
-            self.inv,
-            self.conflict,
-        )
+        self.n = _throw(
+            cand, crad, self.classes(crad), *self._state(), self._rad, self._cls, self.n,
+            self.origin, self.inv, self.upper, self.eps,
+        )  # fmt: skip
         return self.n - before
 
-    def _state(self):
-        return self._keys, self._head, self._nxt, self._pts, self.origin, self.inv, self.cover
+    def _uniform_state(self):
+        return (*self._state(), self.origin, float(self.inv[0]), self.cover)
 
     def prune(self, fr: Fragments) -> Fragments:
-        """The fragments no sample covers, each with its list for :meth:`split`."""
-        vals, org, size, nb = _covered(fr.vals, fr.org, fr.size, *self._state())
+        """The fragments no sample covers; uniform radii also list, for each, the
+        samples that may cover one of its children (for :meth:`split`)."""
+        if fr.rad is not None or not self.uniform:
+            rlo = np.full(fr.n, self.r) if fr.rad is None else fr.rlo()
+            cov = _covered_radii(
+                fr.org, fr.size, rlo, *self._state(), self._rad, self.origin, self.inv,
+                self.upper, self.eps,
+            )  # fmt: skip
+            return fr.take(~cov)
+        vals, org, size, nb = _covered(fr.vals, fr.org, fr.size, *self._uniform_state())
         return Fragments(org, size, vals, None, fr.depth, nb)
 
     def split(self, fr: Fragments) -> Fragments:
-        """The children of pruned fragments that meet the surface and no disk covers.
+        """The children of pruned fragments (uniform radii) that meet the surface and
+        no disk covers.
 
         Only the samples accepted before :meth:`prune` listed them are tried: a
         child that a later sample covers is kept (conservative, never wrong) and
         dropped by the next prune.
         """
-        vals, org, size = _split(fr.vals, fr.org, fr.size, fr.nb, *self._state())
+        vals, org, size = _split(fr.vals, fr.org, fr.size, fr.nb, *self._uniform_state())
         return Fragments(org, size, vals, None, fr.depth + 1)

@@ -24,11 +24,11 @@ of the still-uncovered area, and a dart is accepted iff it conflicts with no
 earlier accepted sample. A batch of darts processed in proposal order is
 therefore *exactly* sequential dart throwing, and the result has the
 distribution of random sequential adsorption run to saturation. A batch is
-resolved in a compiled loop over darts (uniform radii), or without a Python loop
-over darts (adaptive): conflicts with existing samples first, then a greedy
-independent set in proposal order among the survivors (a dart is accepted iff
-all its earlier conflicting darts are rejected; rounds of this rule decide the
-whole batch, and the result equals the sequential one).
+resolved in a compiled loop over darts (the grid), or, in the k-d tree
+fallback, without a Python loop over darts: conflicts with existing samples
+first, then a greedy independent set in proposal order among the survivors (a
+dart is accepted iff all its earlier conflicting darts are rejected; rounds of
+this rule decide the whole batch, and the result equals the sequential one).
 
 **Conflicts.** Uniform: two samples conflict iff their distance is ``< r``, so the
 returned set has minimum distance ``>= r`` and, being maximal, covers the surface
@@ -42,11 +42,12 @@ Coordinates. The JAX proposal kernel runs in each fragment's local frame (its
 origin at 0) in float32, and the host adds the origin in float64, so fragments
 can shrink far below float32's resolution of world coordinates.
 
-Host stages: uniform radii keep their samples on a background grid
-(:mod:`isojax._grid`, numba): darts are thrown one by one, and covering tests and
-fragment splitting run in compiled loops. The adaptive rule (and a uniform
-radius too small for the grid's 21-bit cell indices) uses k-d trees per radius
-class (scipy) and the batch resolver below, with the numpy :func:`split`.
+Host stages: the samples live on a background grid (:mod:`isojax._grid`,
+numba; one grid per radius class under the adaptive rule): darts are thrown one
+by one and covering tests run in compiled loops; uniform radii also split
+fragments in one (adaptive ones use the numpy :func:`split`). A radius too small
+for the grid's 20-bit cell indices falls back to k-d trees per radius class
+(scipy) and the batch resolver above.
 """
 
 from __future__ import annotations
@@ -91,7 +92,6 @@ _DARTS_PER_FRAGMENT = 2.0  # gap-filling proposals per fragment and iteration
 _MAX_DEPTH = 34  # fragment edge >= voxel * 2**-34: float64 still resolves it 2**18 times
 _BYTES_PER_POINT = 4096  # host memory per expected point (points, trees, fragments)
 _EPS = 1e-9  # relative margin: conflicts at d < r (1 + eps/2); cover tests d <= r (1 - eps)
-_NEIGHBOURS = 2  # samples tried per fragment by the one-disk covering test
 
 
 class _PoissonCounts(NamedTuple):
@@ -294,45 +294,14 @@ class _Packing:
             self._trees = self._ext = None
         return int(np.count_nonzero(ok))
 
-    def near(self, org: np.ndarray, size: np.ndarray) -> np.ndarray:
-        """(F, k) indices of the samples nearest to each box centre, -1 padded (uniform)."""
-        idx, tree = self.trees()[0]
-        if tree is None:
-            return np.full((org.shape[0], 1), -1, np.int64)
-        hd = 0.5 * float(np.sqrt(np.sum(size * size, axis=1)).max()) if org.shape[0] else 0.0
-        k = min(_NEIGHBOURS, idx.size)
-        _, j = tree.query(org + 0.5 * size, k=k, distance_upper_bound=self.r + hd, workers=-1)
-        j = j.reshape(org.shape[0], k)
-        return np.where(j < idx.size, idx[np.minimum(j, idx.size - 1)], -1)
-
-    @property
-    def ext(self) -> np.ndarray:
-        """The samples and, as the last row (index -1), a point at infinity."""
-        if self._ext is None:
-            self._ext = np.concatenate([self.points, np.full((1, 3), np.inf)])
-        return self._ext
-
-    def covered(self, org, size, nb) -> np.ndarray:
-        """Boxes that one of the samples ``nb`` (F, k) covers (uniform radius).
-
-        Box ``[org, org + size]`` is covered by sample ``q`` if its farthest corner
-        from ``q`` is within ``r``: then every point of the box conflicts with
-        ``q``. Only the listed samples are tried (a box that another sample would
-        cover is kept: conservative, never wrong); the samples nearest to a box's
-        centre are the ones to try, and children inherit their parent's list.
-        """
-        half = 0.5 * size * (1 + 1e-7)
-        far = np.abs(self.ext[nb] - (org + 0.5 * size)[:, None, :]) + half[:, None, :]
-        d2 = np.einsum("fkj,fkj->fk", far, far)
-        return np.any(d2 <= self.r * self.r * (1 - _EPS), axis=1)
-
     def covered_all(self, org, size, rlo) -> np.ndarray:
-        """Like :meth:`covered`, trying every sample within reach (the adaptive rule).
+        """Boxes ``[org, org + size]`` that one sample covers: a sample whose farthest
+        box corner is within ``max(r_q, rlo)`` (``rlo`` the box's smallest radius);
+        then every point of the box conflicts with it.
 
-        With varying radii the covering sample need not be among the few nearest
-        (a larger disk farther away may cover the box), and a box that is never
-        recognised as covered would be split forever; so all pairs within reach
-        are tried, grouped by radius class to bound their number.
+        Every sample within reach is tried (with varying radii the covering one
+        need not be among the nearest: a larger disk farther away may cover the
+        box), grouped by radius class to bound the pairs.
         """
         out = np.zeros(org.shape[0], bool)
         if not org.shape[0] or not self.points.shape[0]:
@@ -518,12 +487,12 @@ class _Run:
 
 
 def _packing(r_w, lam, org, size, fixed):
-    """The background grid for uniform radii, else radius-class k-d trees."""
+    """The background grid, or (a box too large for its keys) radius-class k-d trees."""
     pts = np.concatenate([org, org + size, fixed]) if org.shape[0] + fixed.shape[0] else None
-    if lam == 1.0 and pts is not None:
+    if pts is not None:
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         if GridPacking.fits(r_w, lo, hi):
-            return GridPacking(r_w, _EPS, lo, hi)
+            return GridPacking(r_w, _EPS, lo, hi, lam)
     return _Packing(r_w, lam)
 
 
@@ -541,7 +510,7 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
     run = _Run(surf, r, field, lam, seeds_from_key(derive(key, Salt.POISSON)), progress, fixed)
     table = table_for(surf, opts)
     area, pilot = _area_estimate(table, run.seeds)
-    # in the flat limit the adaptive count is at most the uniform one
+    # in the flat limit the adaptive count is at most the uniform one (the memory bound)
     expect = RSA_DENSITY * area / (r_w * r_w)
     if expect * _BYTES_PER_POINT > 0.5 * ram_bytes():
         raise ValueError(
@@ -549,8 +518,15 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
             f"{area / surf.scale**2:.3g} in normalised units), needing about "
             f"{expect * _BYTES_PER_POINT / 2**30:.1f} GiB: choose a larger radius"
         )
+    cell_of_region = np.searchsorted(run.cells, table.cell)  # region -> row of the valid cells
+    if field is not None:
+        # the adaptive count: the same density against the local radius, the mean
+        # of r(p)^-2 over the pilot's (uniform, unbiased) darts
+        _, pts, reg, _ = pilot
+        rad = run.cell_radii(pts.astype(np.float64), cell_of_region[reg])
+        expect = RSA_DENSITY * area * float(np.mean(rad**-2.0)) if rad.size else expect
     run.chunk = int(min(1 << 16, max(64, 2 * expect)))
-    _initial_darts(run, table, pilot, expect)
+    _initial_darts(run, table, cell_of_region, pilot, expect)
     fr, history, iterations = _gap_fill(run, opts.weights, expect)
     n = run.pack.points.shape[0] - run.nfixed
     counts = run.counts
@@ -579,10 +555,8 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
     return pd, info
 
 
-def _initial_darts(run: _Run, table, pilot, expect: float) -> None:
+def _initial_darts(run: _Run, table, cell_of_region, pilot, expect: float) -> None:
     """Unbiased surface points from the voxel table, in proposal order, as darts."""
-    # region -> row of the valid cells (in order)
-    cell_of_region = np.searchsorted(run.cells, table.cell)
     target = max(64.0, _INITIAL_DARTS * expect)
     counts, pts, reg, run.start = pilot
     run.counts += counts
@@ -605,15 +579,13 @@ def _prune(run: _Run, fr: Fragments) -> Fragments:
     """Drop the fragments one disk covers."""
     if isinstance(run.pack, GridPacking):
         return run.pack.prune(fr)
-    if fr.rad is not None:
-        return fr.take(~run.pack.covered_all(fr.org, fr.size, fr.rlo()))
-    fr = dataclasses.replace(fr, nb=run.pack.near(fr.org, fr.size))
-    return fr.take(~run.pack.covered(fr.org, fr.size, fr.nb))
+    rlo = np.full(fr.n, run.r_w) if fr.rad is None else fr.rlo()
+    return fr.take(~run.pack.covered_all(fr.org, fr.size, rlo))
 
 
 def _split_live(run: _Run, fr: Fragments) -> Fragments:
     """Children that meet the surface and are not covered."""
-    if isinstance(run.pack, GridPacking):
+    if isinstance(run.pack, GridPacking) and fr.rad is None:
         return run.pack.split(fr)
     return _prune(run, split(fr))
 

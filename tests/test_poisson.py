@@ -256,7 +256,7 @@ def test_box_darts_are_uniform(scale):
 
 
 def _brute_covered(pts, r):
-    """The one-disk covering test against every sample (``_Packing.covered``'s arithmetic)."""
+    """The one-disk covering test against every sample (the grid's arithmetic)."""
 
     def covered(org, size, nb=None):
         half = 0.5 * size * (1 + 1e-7)
@@ -274,15 +274,17 @@ def _grid(r, pts=None, lo=(0, 0, 0), hi=(1, 1, 1)):
     return g
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.integers(1, 400),
     existing=st.integers(0, 40),
     lattice=st.booleans(),
+    lam=st.sampled_from([1.0, 2.0, 5.0, 8.0]),
 )
-def test_grid_darts_equal_sequential(seed, n, existing, lattice):
-    """The background grid throws darts exactly as the brute-force sequential loop.
+def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam):
+    """The background grid throws darts exactly as the brute-force sequential loop,
+    uniform and under the adaptive rule (radii in [r, lam r], several classes).
 
     ``lattice``: darts on a lattice of spacing r, so that many pairs are at
     distance exactly r (kept: not a conflict) or r (1 +- 1e-12), across cell borders.
@@ -293,18 +295,48 @@ def test_grid_darts_equal_sequential(seed, n, existing, lattice):
         ijk = rng.integers(0, 12, (existing + n, 3))
         jitter = rng.choice([0.0, 1e-12, -1e-12], size=(existing + n, 3))
         pts = ijk * r * (1 + jitter) * np.array([1.0, 1.0, 0.2])
+        rad = r * rng.choice([1.0, 2.0, lam], size=existing + n) if lam > 1 else None
     else:
         pts = rng.random((existing + n, 3)) * np.array([1.0, 1.0, 0.2])
-    rad = np.full(existing + n, r)
+        rad = r * (1.0 + (lam - 1.0) * rng.random(existing + n)) if lam > 1 else None
+    rad = np.full(existing + n, r) if rad is None else np.minimum(rad, lam * r)
     ref = sequential_reference(pts, rad)
-    g = _grid(r)
-    g.points = pts[:0]
-    got = g.add(pts[:existing]) + g.add(pts[existing:])  # two batches, and a rehash
-    assert got == ref.size
+    g = GridPacking(r, P._EPS, np.zeros(3), np.ones(3), lam)
+    got = g.add(pts[:existing], rad[:existing]) + g.add(pts[existing:], rad[existing:])
+    assert got == ref.size  # two batches, and a rehash
     np.testing.assert_array_equal(g.points, pts[ref])
+    np.testing.assert_array_equal(g.radii, rad[ref])
     # control: the order matters (a resolver that reorders darts would fail)
     if ref.size < pts.shape[0] - 10:
         assert not np.array_equal(_grid(r, pts[::-1]).points, pts[ref])
+
+
+def test_grid_adaptive_covering_equals_brute_force():
+    """The adaptive covering rule (farthest corner within max(r_q, rlo)) on the grid
+    equals the test against every sample, and the k-d tree path's; control: the
+    uniform rule (r_q ignored) drops fewer boxes."""
+    rng = np.random.default_rng(5)
+    r, lam = 0.02, 8.0
+    pts = rng.random((4000, 3))
+    rad = np.minimum(r * 2.0 ** rng.uniform(0, 3.2, 4000), lam * r)
+    g = GridPacking(r, P._EPS, np.zeros(3), np.ones(3), lam)
+    g.add(pts, rad)
+    org = rng.random((3000, 3))
+    size = np.full((3000, 3), 0.01) * rng.uniform(0.5, 3.0, (3000, 1))
+    frad = r * (1 + (lam - 1) * rng.random((3000, 8)))
+    fr = GF.Fragments(org, size, rng.normal(size=(3000, 8)), frad, 2)
+    half = 0.5 * size * (1 + 1e-7)
+    far = np.abs(g.points[None] - (org + 0.5 * size)[:, None]) + half[:, None]
+    lim = np.maximum(g.radii[None, :], fr.rlo()[:, None])
+    brute = np.any(np.sum(far**2, axis=2) <= lim**2 * (1 - P._EPS), axis=1)
+    assert 0.05 < brute.mean() < 0.95
+    kept = g.prune(fr)
+    np.testing.assert_array_equal(kept.org, org[~brute])
+    trees = P._Packing(r, lam)
+    trees.points, trees.radii = g.points, g.radii
+    np.testing.assert_array_equal(trees.covered_all(org, size, fr.rlo()), brute)
+    uniform = np.any(np.sum(far**2, axis=2) <= fr.rlo()[:, None] ** 2 * (1 - P._EPS), axis=1)
+    assert uniform.sum() < brute.sum()
 
 
 def test_grid_fixed_points_and_box_limits():
@@ -325,6 +357,8 @@ def test_grid_fixed_points_and_box_limits():
     assert not GridPacking.fits(1e-7, [0, 0, 0], [1, 1, 1])  # 21-bit cell indices
     with pytest.raises(ValueError, match="too large"):
         GridPacking(1e-7, P._EPS, np.zeros(3), np.ones(3))
+    with pytest.raises(ValueError, match="radius r"):
+        g.radii = np.full(len(g.points), 2 * r)
 
 
 @pytest.mark.parametrize("box", [0.004, 0.03, 0.06])
@@ -356,23 +390,28 @@ def test_grid_prune_and_split_equal_brute_force(box):
         assert np.any(pruned.nb[:, 0] == -2)
     for a, b in zip((want.vals, want.org, want.size), (got.vals, got.org, got.size), strict=True):
         np.testing.assert_array_equal(a, b)
-    nearest = cKDTree(g.points).query(org + 0.5 * size, k=1)[1][:, None]
-    near_only = P._Packing(r, 1.0)
-    near_only.points = g.points
     if box == 0.03:  # tiny boxes: the nearest sample decides; large: none covers
-        assert np.sum(~near_only.covered(org, size, nearest)) > keep.sum()
+        nearest = g.points[cKDTree(g.points).query(org + 0.5 * size, k=1)[1]]
+        far = np.abs(nearest - (org + 0.5 * size)) + 0.5 * size * (1 + 1e-7)
+        near_covered = np.sum(far * far, axis=1) <= r * r * (1 - P._EPS)
+        assert np.sum(~near_covered) > keep.sum()
 
 
-def test_covered_boxes_are_covered():
-    """Every point of a box declared covered is within r of the covering sample."""
+@pytest.mark.parametrize("grid", [True, False], ids=["grid", "kdtree"])
+def test_covered_boxes_are_covered(grid):
+    """Every point of a box declared covered is within r of some sample (the grid,
+    and the k-d tree fallback with the same rule)."""
     rng = np.random.default_rng(1)
     r = 0.1
-    pack = P._Packing(r, 1.0)
+    pack = _grid(r) if grid else P._Packing(r, 1.0)
     pack.add(rng.random((400, 3)), np.full(400, r))
     org = rng.random((3000, 3))
     size = rng.random((3000, 3)) * 0.06
-    nb = pack.near(org, size)
-    cov = pack.covered(org, size, nb)
+    if grid:
+        left = pack.prune(GF.Fragments(org, size, np.zeros((3000, 8)), None, 0)).org
+        cov = ~(org[:, None, :] == left[None, :, :]).all(axis=2).any(axis=1)
+    else:
+        cov = pack.covered_all(org, size, np.full(3000, r))
     assert cov.any() and not cov.all()
     tree = cKDTree(pack.points)
     for i in np.flatnonzero(cov)[:300]:
