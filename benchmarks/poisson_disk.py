@@ -7,7 +7,9 @@ one process and on the same surface:
 2. isojax: ``isojax.poisson_disk(key, surf, radius=r)`` (uniform, to maximality).
    The first call on a surface builds its region table and, the first time in the
    process, JIT-compiles the kernels: it is reported as *first call*, never mixed
-   into the steady state, which is the best of ``--repeat`` calls with other keys.
+   into the steady state, which is the best of ``--repeat`` calls with other keys
+   after 3 more warm-up calls (the gap-filling kernel compiles once per
+   fragment-count bucket, and the first calls still meet new buckets).
 3. Peers on the marching-cubes mesh (scikit-image, same volume, level, spacing and
    origin, so that its coordinates are isojax's world coordinates), best of
    ``--repeat``: pymeshlab ``generate_sampling_poisson_disk`` with the absolute
@@ -65,6 +67,7 @@ QUICK_RADII = (0.016, 0.01)
 #: Targets of the issue.
 TARGET_RATE = 100e3  # points / s to verified maximality
 TARGET_RATIO = 2.0  # x pymeshlab points / s
+WARMUP = 3  # calls between the first call and the timed ones
 TARGET_E2E = 2.0  # isojax poisson-disk / (marching cubes + pymeshlab), fresh processes
 
 
@@ -166,6 +169,10 @@ def bench_isojax(surf, r, repeat, tester):
     t_first, (pd, first) = timed(
         lambda: isojax.poisson_disk(jax.random.key(10_000), surf, radius=r)
     )
+    # warm-up with other keys: each new fragment-count bucket of the gap-filling
+    # kernel compiles once per process, which the first few calls still meet
+    for i in range(WARMUP):
+        isojax.poisson_disk(jax.random.key(20_000 + i), surf, radius=r)
     t_best, (pd, info) = best_of(
         lambda i: isojax.poisson_disk(jax.random.key(i), surf, radius=r), repeat
     )

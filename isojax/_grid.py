@@ -191,66 +191,61 @@ def _covers(keys, head, nxt, pts, o, inv, cx, cy, cz, hx, hy, hz, lim):
 _K = 8  # samples listed per fragment for its children's covering tests
 
 
-@numba.njit(cache=True, nogil=True)
-def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
-    """The boxes no sample covers (their vals, org, size), and for each the samples
-    that may cover one of its children.
+@numba.njit(cache=True, nogil=True, inline="always")
+def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
+    """Whether one sample covers the box (centre ``c``, half-edges ``h``); if not,
+    ``row`` lists the samples within ``r + |h| / 2`` of ``c`` (``row[0] == -2``:
+    more than :data:`_K`; -1 ends a shorter list).
 
-    A child's centre is within ``|h| / 2`` of its parent's (``h`` the half-edges),
-    so a sample that covers a child is within ``r + |h| / 2`` of the parent's
-    centre: those are listed, up to :data:`_K` (``nb[i, 0] == -2``: more; the
-    children then search the grid).
+    A child's centre is within ``|h| / 2`` of its parent's, so a sample that
+    covers a child is within ``r + |h| / 2`` of the parent's centre: the children
+    try the list, or search the grid where it overflowed.
     """
-    f = org.shape[0]
-    out_v = np.empty((f, 8))
-    out_o = np.empty((f, 3))
-    out_s = np.empty((f, 3))
-    nb = np.full((f, _K), -1, np.int64)
     r = math.sqrt(lim)
-    m = 0
-    for i in range(f):
+    reach = r + 0.5 * math.sqrt(hx * hx + hy * hy + hz * hz)
+    reach2 = reach * reach
+    listed = 0
+    for a in range(_cell(cx - reach, o[0], inv), _cell(cx + reach, o[0], inv) + 1):
+        for b in range(_cell(cy - reach, o[1], inv), _cell(cy + reach, o[1], inv) + 1):
+            for c in range(_cell(cz - reach, o[2], inv), _cell(cz + reach, o[2], inv) + 1):
+                s = _find(keys, _key(0, a, b, c))
+                if keys[s] == _EMPTY:
+                    continue
+                q = head[s]
+                while q >= 0:
+                    dx, dy, dz = abs(pts[q, 0] - cx), abs(pts[q, 1] - cy), abs(pts[q, 2] - cz)
+                    fx, fy, fz = dx + hx, dy + hy, dz + hz
+                    if fx * fx + fy * fy + fz * fz <= lim:
+                        return True
+                    if dx * dx + dy * dy + dz * dz <= reach2:
+                        if listed < _K:
+                            row[listed] = q
+                        listed += 1
+                    q = nxt[q]
+    if listed > _K:
+        row[0] = -2
+    elif listed < _K:
+        row[listed] = -1
+    return False
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
+    """The boxes no sample covers (their vals, org, size) and their sample lists
+    (:func:`_list_box`), on all cores."""
+    f = org.shape[0]
+    nb = np.empty((f, _K), np.int64)
+    keep = np.zeros(f, np.bool_)
+    for i in numba.prange(f):
         h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
-        cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
-        hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
-        reach = r + 0.5 * math.sqrt(hx * hx + hy * hy + hz * hz)
-        reach2 = reach * reach
-        listed = 0
-        covered = False
-        for a in range(_cell(cx - reach, o[0], inv), _cell(cx + reach, o[0], inv) + 1):
-            for b in range(_cell(cy - reach, o[1], inv), _cell(cy + reach, o[1], inv) + 1):
-                for c in range(_cell(cz - reach, o[2], inv), _cell(cz + reach, o[2], inv) + 1):
-                    s = _find(keys, _key(0, a, b, c))
-                    if keys[s] == _EMPTY:
-                        continue
-                    q = head[s]
-                    while q >= 0:
-                        dx, dy, dz = abs(pts[q, 0] - cx), abs(pts[q, 1] - cy), abs(pts[q, 2] - cz)
-                        fx, fy, fz = dx + hx, dy + hy, dz + hz
-                        if fx * fx + fy * fy + fz * fz <= lim:
-                            covered = True
-                            break
-                        if dx * dx + dy * dy + dz * dz <= reach2:
-                            if listed < _K:
-                                nb[m, listed] = q
-                            listed += 1
-                        q = nxt[q]
-                    if covered:
-                        break
-                if covered:
-                    break
-            if covered:
-                break
-        if covered:
-            for j in range(_K):
-                nb[m, j] = -1
-            continue
-        if listed > _K:
-            nb[m, 0] = -2
-        out_v[m] = vals[i]
-        out_o[m] = org[i]
-        out_s[m] = size[i]
-        m += 1
-    return out_v[:m], out_o[:m], out_s[:m], nb[:m]
+        keep[i] = not _list_box(
+            keys, head, nxt, pts, o, inv, lim,
+            org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2,
+            h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7),
+            nb[i],
+        )  # fmt: skip
+    idx = np.flatnonzero(keep)
+    return vals[idx], org[idx], size[idx], nb[idx]
 
 
 @numba.njit(cache=True, nogil=True)
