@@ -81,6 +81,29 @@ def _rehash(keys, head, nxt, pts, cls, n, o, inv):
         _insert(keys, head, nxt, pts, cls, q, o, inv)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _any(keys, head, nxt, pts, rad, o, iv, k, x, y, z, hx, hy, hz, reach, rmin, factor, strict):
+    """Whether a sample ``q`` of class ``k`` in the cells within ``reach`` of ``(x, y, z)``
+    has ``sum((|q - x| + h)^2) < max(rmin, r_q)^2 factor`` (``<=`` unless ``strict``)."""
+    for a in range(_cell(x - reach, o[0], iv), _cell(x + reach, o[0], iv) + 1):
+        for b in range(_cell(y - reach, o[1], iv), _cell(y + reach, o[1], iv) + 1):
+            for c in range(_cell(z - reach, o[2], iv), _cell(z + reach, o[2], iv) + 1):
+                s = _find(keys, _key(k, a, b, c))
+                if keys[s] == _EMPTY:
+                    continue
+                q = head[s]
+                while q >= 0:
+                    fx = abs(pts[q, 0] - x) + hx
+                    fy = abs(pts[q, 1] - y) + hy
+                    fz = abs(pts[q, 2] - z) + hz
+                    m = max(rmin, rad[q])
+                    d2, lim = fx * fx + fy * fy + fz * fz, m * m * factor
+                    if d2 < lim or (not strict and d2 == lim):
+                        return True
+                    q = nxt[q]
+    return False
+
+
 @numba.njit(cache=True, nogil=True)
 def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, eps):
     """Sequential dart throwing: dart ``d`` is kept iff no sample ``q`` (earlier darts
@@ -93,29 +116,10 @@ def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, e
         x, y, z, rp = cand[d, 0], cand[d, 1], cand[d, 2], crad[d]
         free = True
         for k in range(upper.shape[0]):
-            iv = inv[k]
             reach = max(rp, upper[k]) * (1 + eps)
-            for a in range(_cell(x - reach, o[0], iv), _cell(x + reach, o[0], iv) + 1):
-                for b in range(_cell(y - reach, o[1], iv), _cell(y + reach, o[1], iv) + 1):
-                    for c in range(_cell(z - reach, o[2], iv), _cell(z + reach, o[2], iv) + 1):
-                        s = _find(keys, _key(k, a, b, c))
-                        if keys[s] == _EMPTY:
-                            continue
-                        q = head[s]
-                        while q >= 0:
-                            dx, dy, dz = x - pts[q, 0], y - pts[q, 1], z - pts[q, 2]
-                            m = max(rp, rad[q])
-                            if dx * dx + dy * dy + dz * dz < m * m * (1 + eps):
-                                free = False
-                                break
-                            q = nxt[q]
-                        if not free:
-                            break
-                    if not free:
-                        break
-                if not free:
-                    break
-            if not free:
+            if _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                    x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
+                free = False
                 break
         if free:
             pts[n, 0], pts[n, 1], pts[n, 2] = x, y, z
@@ -126,42 +130,21 @@ def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, e
     return n
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _covered_radii(org, size, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
     box corner is within ``max(r_q, rlo)`` (``rlo`` the box's smallest radius)."""
     f = org.shape[0]
     out = np.zeros(f, np.bool_)
-    for i in range(f):
+    for i in numba.prange(f):
         h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
         cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
         hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
         for k in range(upper.shape[0]):
-            iv = inv[k]
             reach = max(upper[k], rlo[i])
-            for a in range(_cell(cx - reach, o[0], iv), _cell(cx + reach, o[0], iv) + 1):
-                for b in range(_cell(cy - reach, o[1], iv), _cell(cy + reach, o[1], iv) + 1):
-                    for c in range(_cell(cz - reach, o[2], iv), _cell(cz + reach, o[2], iv) + 1):
-                        s = _find(keys, _key(k, a, b, c))
-                        if keys[s] == _EMPTY:
-                            continue
-                        q = head[s]
-                        while q >= 0:
-                            fx = abs(pts[q, 0] - cx) + hx
-                            fy = abs(pts[q, 1] - cy) + hy
-                            fz = abs(pts[q, 2] - cz) + hz
-                            m = max(rad[q], rlo[i])
-                            if fx * fx + fy * fy + fz * fz <= m * m * (1 - eps):
-                                out[i] = True
-                                break
-                            q = nxt[q]
-                        if out[i]:
-                            break
-                    if out[i]:
-                        break
-                if out[i]:
-                    break
-            if out[i]:
+            if _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                    cx, cy, cz, hx, hy, hz, reach, rlo[i], 1 - eps, False):  # fmt: skip
+                out[i] = True
                 break
     return out
 
