@@ -426,6 +426,9 @@ def _cells_on_grid(origin, grid, shape):
     return jnp.clip(idx, 0, jnp.asarray(np.asarray(shape) - 2, jnp.int32)[None, :])
 
 
+_ROW_SCATTER_MAX = 1 << 25  # grid nodes x batches scattered at once (128 MiB of float32)
+
+
 @functools.partial(jax.jit, static_argnames=("shape", "fp", "cfg", "with_params"))
 def _integrate_grad(
     seeds, corners, origin, size, level, valid, grid, allp, *, shape, fp, cfg, with_params
@@ -437,15 +440,29 @@ def _integrate_grad(
     pos = cells[:, None, :] + jnp.asarray(offs, jnp.int32)[None, :, :]  # (M, 8, 3)
     flat = (pos[..., 0] * shape[1] + pos[..., 1]) * shape[2] + pos[..., 2]
     size_ = shape[0] * shape[1] * shape[2]
-    # one scatter of rows of B (grid node, batch): XLA on CPU pays per scattered
-    # row, so this is ~3x faster than one scatter per batch
-    g = jax.lax.optimization_barrier(g)
-    rows = jnp.moveaxis(g, 0, -1).reshape(-1, nb)
-    per_batch = jnp.zeros((size_, nb), jnp.float32).at[flat.ravel()].add(rows)
     # two passes (mean, then squared deviations): no float32 cancellation
-    mean = jnp.mean(per_batch, axis=1)
-    dev = per_batch - mean[:, None]
-    vars_ = jnp.sum(dev * dev, axis=1) / (nb * (nb - 1))
+    g = jax.lax.optimization_barrier(g)  # (not recomputed inside the scatters)
+    if size_ * nb <= _ROW_SCATTER_MAX:
+        # one scatter of rows of B (grid node, batch): XLA on CPU pays per scattered
+        # row, so this is ~3x faster than one scatter per batch
+        rows = jnp.moveaxis(g, 0, -1).reshape(-1, nb)
+        per_batch = jnp.zeros((size_, nb), jnp.float32).at[flat.ravel()].add(rows)
+        mean = jnp.mean(per_batch, axis=1)
+        dev = per_batch - mean[:, None]
+        vars_ = jnp.sum(dev * dev, axis=1) / (nb * (nb - 1))
+    else:  # a large grid: one batch at a time, in the memory of two grids
+
+        def scatter(gb):
+            return jnp.zeros(size_, jnp.float32).at[flat.ravel()].add(gb.ravel())
+
+        mean = scatter(jnp.mean(g, axis=0))
+
+        def step(acc, gb):
+            dev = scatter(gb) - mean
+            return acc + dev * dev, None
+
+        ss, _ = jax.lax.scan(step, jnp.zeros(size_, jnp.float32), g)
+        vars_ = ss / (nb * (nb - 1))
     gl_b = -jnp.sum(g, axis=(1, 2))
     gl = jnp.mean(gl_b)
     gls = jnp.std(gl_b, ddof=1) / np.sqrt(nb)

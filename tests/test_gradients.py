@@ -405,6 +405,26 @@ def test_value_is_integrates_estimator_on_the_gradients_proposals(key):
     assert abs(float(other.value) - float(est.value)) < 5 * float(est.stderr)
 
 
+def test_large_grid_scatter_path_equals_row_scatter(key, monkeypatch):
+    """Grids too large for one (node, batch) scatter take one batch at a time: the
+    same means and standard errors."""
+    import sys
+
+    I = sys.modules["isojax.integrate"]  # (isojax.integrate is the function)
+    values = bumpy_sphere(0)
+    _, a = grad8(key, values)
+    monkeypatch.setattr(I, "_ROW_SCATTER_MAX", 0)
+    statics = ("shape", "fp", "cfg", "with_params")
+    fresh = jax.jit(I._integrate_grad.__wrapped__, static_argnames=statics)
+    monkeypatch.setattr(I, "_integrate_grad", fresh)
+    _, b = grad8(key, values)
+    np.testing.assert_allclose(np.asarray(a.values), np.asarray(b.values), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(a.values_stderr), np.asarray(b.values_stderr), rtol=1e-4, atol=1e-7
+    )
+    assert float(np.abs(np.asarray(a.values)).max()) > 0
+
+
 # --------------------------------------------------------------------------
 # bad input and degenerate data
 # --------------------------------------------------------------------------
