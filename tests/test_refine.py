@@ -207,6 +207,26 @@ def test_smooth_closed_surface_needs_no_insertion(key):
     assert np.array_equal(mesh.faces, isojax.restricted_delaunay(pd, surf, refine=False).faces)
 
 
+@pytest.mark.skipif(not (DATA / "meshes" / "Botijo.obj").exists(), reason="no shared data")
+def test_adaptive_mesh_closes_with_refinement():
+    """AMPS (curvature radii, lam = 8) of a distance field: the plain mesh has holes,
+    the refined one is exact (closed, oriented, marching cubes' topology) with its
+    angles >= 25 deg. Negative control: refinement off fails the same checks."""
+    from isojax.sdf import mesh_sdf
+
+    vol = mesh_sdf(DATA / "meshes" / "Botijo.obj", 96)
+    surf = isojax.isosurface(vol, 0.0)
+    field = isojax.curvature_radius(vol, surf, 0.012, 8.0, grade=0.15)
+    for seed in range(2):
+        pd, _ = isojax.poisson_disk(jax.random.key(seed), surf, 0.012, adaptive=field, lam=8.0)
+        assert pd.radii.max() > 3 * pd.radii.min()  # really adaptive
+        plain = isojax.restricted_delaunay(pd, surf, inside="below")
+        assert not exact(plain, vol, 0.0)
+        mesh = isojax.restricted_delaunay(pd, surf, inside="below", refine=True)
+        assert mesh.metadata["certified"] and exact(mesh, vol, 0.0)
+        assert min_angle(mesh) >= 25.0
+
+
 def test_voronoi_edge_crossings_are_counted_exactly():
     """A segment through a sphere's distance field crosses it twice; one inside, none."""
     vol = isojax.examples.sphere(16)
