@@ -205,7 +205,6 @@ class _Packing:
         self.points = np.zeros((0, 3))
         self.radii = np.zeros(0)
         self._trees = None
-        self._ext = None
 
     def _cls(self, radii):
         if self.nclass == 1:
@@ -291,7 +290,7 @@ class _Packing:
         if np.any(ok):
             self.points = np.concatenate([self.points, cand[ok]])
             self.radii = np.concatenate([self.radii, crad[ok]])
-            self._trees = self._ext = None
+            self._trees = None
         return int(np.count_nonzero(ok))
 
     def covered_all(self, org, size, rlo) -> np.ndarray:

@@ -339,6 +339,18 @@ def test_grid_adaptive_covering_equals_brute_force():
     assert uniform.sum() < brute.sum()
 
 
+def test_kdtree_fallback_is_maximal(sphere_surf, monkeypatch):
+    """A box too large for the grid's keys falls back to k-d trees: still maximal,
+    with minimum distance r, and the same RSA density (within 3 %) as the grid."""
+    r = 0.05
+    grid_pd, _ = isojax.poisson_disk(jax.random.key(4), sphere_surf, radius=r)
+    monkeypatch.setattr(GridPacking, "fits", staticmethod(lambda r, lo, hi: False))
+    pd, info = isojax.poisson_disk(jax.random.key(4), sphere_surf, radius=r)
+    assert info.maximal and abs(len(pd) / len(grid_pd) - 1) < 0.03
+    assert min_distance_ratio(pd) >= 1.0
+    assert isojax.coverage(jax.random.key(5), pd, sphere_surf, n=100_000).ratio <= 1.0
+
+
 def test_grid_fixed_points_and_box_limits():
     """Fixed samples (a neighbouring chunk's) are kept as given, and darts respect them."""
     rng = np.random.default_rng(3)
