@@ -5,9 +5,9 @@ a cell lists its samples (a chain through ``nxt``). A query reads only the
 cells that its reach meets: 2 x 2 x 2 cells for a conflict check (reach ``r``),
 about 3 x 3 x 3 for a covering test. Adaptive radii (in ``[r, lam r]``) are
 grouped into classes ``[r 2^c, r 2^(c+1))``, each on its own grid of cells of
-edge twice its largest radius, so that a query reads a few cells per class. Two samples closer than ``r`` conflict,
-so a cell holds a few samples, and the work of a query is bounded whatever the
-voxel size or the number of samples. (Cells of edge ``r / sqrt(3)``, one
+edge twice its largest radius, so that a query reads a few cells per class.
+Two samples closer than ``r`` conflict, so a cell holds a few samples, and the
+work of a query is bounded whatever the voxel size or the number of samples. (Cells of edge ``r / sqrt(3)``, one
 sample each, would need 5 x 5 x 5 lookups per query; edges from ``r`` to ``3 r``
 were timed and ``2 r`` was fastest.) It replaces the k-d tree builds and
 queries of every gap-filling iteration:
@@ -38,6 +38,7 @@ _EDGE = 2.0  # grid cell edge / the class's largest radius
 _MUL = np.uint64(0x9E3779B97F4A7C15)
 _EMPTY = -1
 _OFF = 1 << 19  # cell index offset: 20 bits per axis, the radius class above them
+MAX_LAM = 128.0  # at most 7 radius classes: 3 key bits
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -49,7 +50,7 @@ def _key(cls, i, j, k):
 def _find(keys, key):
     """Slot of ``key`` in the open-addressing table, or the empty slot it would take."""
     mask = keys.shape[0] - 1
-    h = np.int64((np.uint64(key) * _MUL) >> np.uint64(40)) & mask
+    h = np.int64((np.uint64(key) * _MUL) >> np.uint64(32)) & mask  # tables <= 2^32 slots
     while keys[h] != _EMPTY and keys[h] != key:
         h = (h + 1) & mask
     return h
@@ -303,8 +304,10 @@ class GridPacking:
     def __init__(self, r: float, eps: float, lo, hi, lam: float = 1.0):
         """Samples will lie in the box ``[lo, hi]`` (world)."""
         self.r, self.lam, self.eps = float(r), float(lam), float(eps)
-        if not self.fits(r, lo, hi):
-            raise ValueError("the box is too large for a grid of cells of edge 2 r")
+        if not self.fits(r, lo, hi, lam):
+            raise ValueError(
+                f"the box is too large for a grid of cells of edge 2 r, or lam > {MAX_LAM:g}"
+            )
         self.origin = np.asarray(lo, np.float64) - 2 * self.r
         nclass = max(1, math.ceil(math.log2(lam) - 1e-12)) if lam > 1 else 1
         self.upper = np.array(
@@ -321,10 +324,11 @@ class GridPacking:
         self._head = np.empty(16, np.int64)
 
     @staticmethod
-    def fits(r, lo, hi) -> bool:
-        """Whether the box's cell indices stay within the 20 bits per axis of a key."""
+    def fits(r, lo, hi, lam: float = 1.0) -> bool:
+        """Whether the box's cell indices stay within the 20 bits per axis of a key,
+        and the radius classes within its 3 bits."""
         ext = (np.asarray(hi, np.float64) - np.asarray(lo, np.float64)) / (_EDGE * r) + 8
-        return bool(np.all(np.isfinite(ext)) and np.all(ext < _OFF))
+        return bool(np.all(np.isfinite(ext)) and np.all(ext < _OFF) and lam <= MAX_LAM)
 
     @property
     def uniform(self) -> bool:

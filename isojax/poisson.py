@@ -490,7 +490,7 @@ def _packing(r_w, lam, org, size, fixed):
     pts = np.concatenate([org, org + size, fixed]) if org.shape[0] + fixed.shape[0] else None
     if pts is not None:
         lo, hi = pts.min(axis=0), pts.max(axis=0)
-        if GridPacking.fits(r_w, lo, hi):
+        if GridPacking.fits(r_w, lo, hi, lam):
             return GridPacking(r_w, _EPS, lo, hi, lam)
     return _Packing(r_w, lam)
 

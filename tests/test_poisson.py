@@ -344,7 +344,7 @@ def test_kdtree_fallback_is_maximal(sphere_surf, monkeypatch):
     with minimum distance r, and the same RSA density (within 3 %) as the grid."""
     r = 0.05
     grid_pd, _ = isojax.poisson_disk(jax.random.key(4), sphere_surf, radius=r)
-    monkeypatch.setattr(GridPacking, "fits", staticmethod(lambda r, lo, hi: False))
+    monkeypatch.setattr(GridPacking, "fits", staticmethod(lambda *a: False))
     pd, info = isojax.poisson_disk(jax.random.key(4), sphere_surf, radius=r)
     assert info.maximal and abs(len(pd) / len(grid_pd) - 1) < 0.03
     assert min_distance_ratio(pd) >= 1.0
@@ -366,7 +366,8 @@ def test_grid_fixed_points_and_box_limits():
             kept.append(p)
     np.testing.assert_array_equal(g.points, np.asarray(kept))
     assert GridPacking.fits(r, [0, 0, 0], [1, 1, 1])
-    assert not GridPacking.fits(1e-7, [0, 0, 0], [1, 1, 1])  # 21-bit cell indices
+    assert not GridPacking.fits(1e-7, [0, 0, 0], [1, 1, 1])  # 20-bit cell indices
+    assert not GridPacking.fits(r, [0, 0, 0], [1, 1, 1], lam=200.0)  # 3-bit classes
     with pytest.raises(ValueError, match="too large"):
         GridPacking(1e-7, P._EPS, np.zeros(3), np.ones(3))
     with pytest.raises(ValueError, match="radius r"):
