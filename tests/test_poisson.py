@@ -381,7 +381,8 @@ def test_grid_prune_and_split_equal_brute_force(box):
     Boxes from far below r to about r (lists overflow at the largest size, and
     the children then search the grid). The split equals the numpy split with the
     brute-force covering test. Control: a test against the nearest sample only
-    (the k-d tree path's shortcut) keeps boxes that the grid drops.
+    (the shortcut of the k-d tree code before the grid) keeps boxes that the grid
+    drops.
     """
     rng = np.random.default_rng(4)
     r = 0.1
