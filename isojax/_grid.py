@@ -33,9 +33,10 @@ import numba
 import numpy as np
 
 from ._gapfill import Fragments
+from ._streams import FIB64
 
 _EDGE = 2.0  # grid cell edge / the class's largest radius
-_MUL = np.uint64(0x9E3779B97F4A7C15)
+_MUL = np.uint64(FIB64)
 _EMPTY = -1
 _OFF = 1 << 19  # cell index offset: 20 bits per axis, the radius class above them
 MAX_LAM = 128.0  # at most 7 radius classes: 3 key bits

@@ -89,6 +89,11 @@ class Mix(enum.IntEnum):
     FACE = 0x68E31DA4  # cell-face hashes of the gradient's crease points
 
 
+# Fibonacci hashing (2^64 / golden ratio): the Poisson-disk grid's hash table of
+# cell keys (isojax._grid); not a random stream, but written here with the others
+FIB64 = 0x9E3779B97F4A7C15
+
+
 def triple32(x):
     """Wellons' 32-bit integer hash (near-ideal avalanche)."""
     x = x ^ (x >> jnp.uint32(17))
