@@ -107,9 +107,9 @@ def window(g, op):
 def split(fr: Fragments, covered=None) -> Fragments:
     """The 8 children of every fragment that meet the surface (exact corner test).
 
-    ``covered(org, size, nb) -> mask``, if given, drops covered children before
-    their corner values are gathered (children inherit their parent's ``nb``):
-    the reference for the compiled :meth:`isojax._grid.GridPacking.split`.
+    ``covered(org, size) -> mask``, if given, drops covered children before their
+    corner values are gathered: the reference for the compiled
+    :meth:`isojax._grid.GridPacking.split`.
     """
     g = grid27(fr.vals)
     lo, hi = window(g, np.minimum), window(g, np.maximum)
@@ -117,13 +117,11 @@ def split(fr: Fragments, covered=None) -> Fragments:
     parent, child = keep >> 3, keep & 7
     half = 0.5 * fr.size[parent]
     org = fr.org[parent] + half * CORNERS[child]
-    nb = None if fr.nb is None else fr.nb[parent]
     if covered is not None:
-        live = ~covered(org, half, nb)
+        live = ~covered(org, half)
         parent, child, half, org = parent[live], child[live], half[live], org[live]
-        nb = None if nb is None else nb[live]
     rad = None if fr.rad is None else children(grid27(fr.rad), parent, child)
-    return Fragments(org, half, children(g, parent, child), rad, fr.depth + 1, nb)
+    return Fragments(org, half, children(g, parent, child), rad, fr.depth + 1)
 
 
 def trilinear(corners: np.ndarray, t: np.ndarray) -> np.ndarray:

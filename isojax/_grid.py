@@ -151,28 +151,6 @@ def _covered_radii(org, size, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps
     return out
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _covers(keys, head, nxt, pts, o, inv, cx, cy, cz, hx, hy, hz, lim):
-    """Whether one sample (uniform radius) covers the box of centre ``c`` and
-    half-edges ``h``: its farthest corner at squared distance ``<= lim``."""
-    r = math.sqrt(lim)
-    for a in range(_cell(cx - r, o[0], inv), _cell(cx + r, o[0], inv) + 1):
-        for b in range(_cell(cy - r, o[1], inv), _cell(cy + r, o[1], inv) + 1):
-            for c in range(_cell(cz - r, o[2], inv), _cell(cz + r, o[2], inv) + 1):
-                s = _find(keys, _key(0, a, b, c))
-                if keys[s] == _EMPTY:
-                    continue
-                q = head[s]
-                while q >= 0:
-                    fx = abs(pts[q, 0] - cx) + hx
-                    fy = abs(pts[q, 1] - cy) + hy
-                    fz = abs(pts[q, 2] - cz) + hz
-                    if fx * fx + fy * fy + fz * fz <= lim:
-                        return True
-                    q = nxt[q]
-    return False
-
-
 _K = 8  # samples listed per fragment for its children's covering tests
 
 
@@ -234,10 +212,11 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
 
 
 @numba.njit(cache=True, nogil=True)
-def _split(vals, org, size, nb, keys, head, nxt, pts, o, inv, lim):
+def _split(vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps):
     """Children of every fragment that meet the surface (exact corner test) and no
     disk covers; as :func:`isojax._gapfill.split`, child by child. The covering
     samples are looked for among the parent's listed ones (see :func:`_covered`)."""
+    lim = r * r * (1 - eps)  # the uniform covering bound (GridPacking.cover)
     f = vals.shape[0]
     out_v = np.empty((8 * f, 8))
     out_o = np.empty((8 * f, 3))
@@ -271,7 +250,8 @@ def _split(vals, org, size, nb, keys, head, nxt, pts, o, inv, lim):
             hx, hy, hz = 0.5 * h0 * (1 + 1e-7), 0.5 * h1 * (1 + 1e-7), 0.5 * h2 * (1 + 1e-7)
             covered = False
             if nb[i, 0] == -2:
-                covered = _covers(keys, head, nxt, pts, o, inv, cx, cy, cz, hx, hy, hz, lim)
+                covered = _any(keys, head, nxt, pts, rad, o, inv, 0,
+                               cx, cy, cz, hx, hy, hz, math.sqrt(lim), r, 1 - eps, False)  # fmt: skip
             else:
                 for j in range(_K):
                     q = nb[i, j]
@@ -424,5 +404,8 @@ class GridPacking:
         child that a later sample covers is kept (conservative, never wrong) and
         dropped by the next prune.
         """
-        vals, org, size = _split(fr.vals, fr.org, fr.size, fr.nb, *self._uniform_state())
+        vals, org, size = _split(
+            fr.vals, fr.org, fr.size, fr.nb, *self._state(), self._rad, self.origin,
+            float(self.inv[0]), self.r, self.eps,
+        )  # fmt: skip
         return Fragments(org, size, vals, None, fr.depth + 1)

@@ -518,14 +518,14 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
             f"{expect * _BYTES_PER_POINT / 2**30:.1f} GiB: choose a larger radius"
         )
     cell_of_region = np.searchsorted(run.cells, table.cell)  # region -> row of the valid cells
-    if field is not None:
+    _, pts, reg, _ = pilot
+    pilot_rad = run.cell_radii(pts.astype(np.float64), cell_of_region[reg])
+    if field is not None and pilot_rad.size:
         # the adaptive count: the same density against the local radius, the mean
         # of r(p)^-2 over the pilot's (uniform, unbiased) darts
-        _, pts, reg, _ = pilot
-        rad = run.cell_radii(pts.astype(np.float64), cell_of_region[reg])
-        expect = RSA_DENSITY * area * float(np.mean(rad**-2.0)) if rad.size else expect
+        expect = RSA_DENSITY * area * float(np.mean(pilot_rad**-2.0))
     run.chunk = int(min(1 << 16, max(64, 2 * expect)))
-    _initial_darts(run, table, cell_of_region, pilot, expect)
+    _initial_darts(run, table, cell_of_region, pilot, pilot_rad, expect)
     fr, history, iterations = _gap_fill(run, opts.weights, expect)
     n = run.pack.points.shape[0] - run.nfixed
     counts = run.counts
@@ -554,15 +554,15 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
     return pd, info
 
 
-def _initial_darts(run: _Run, table, cell_of_region, pilot, expect: float) -> None:
-    """Unbiased surface points from the voxel table, in proposal order, as darts."""
+def _initial_darts(run: _Run, table, cell_of_region, pilot, pilot_rad, expect: float) -> None:
+    """Unbiased surface points from the voxel table, in proposal order, as darts
+    (first the pilot's, with their radii ``pilot_rad``)."""
     target = max(64.0, _INITIAL_DARTS * expect)
-    counts, pts, reg, run.start = pilot
+    counts, pts, _, run.start = pilot
     run.counts += counts
     acc_rate = max(pts.shape[0], 1) / run.start
     darts = pts.shape[0]
-    pts = pts.astype(np.float64)
-    run.add(pts, run.cell_radii(pts, cell_of_region[reg]))
+    run.add(pts.astype(np.float64), pilot_rad)
     while darts < target:
         c, pts, reg, lanes = _table_darts(
             table, run.seeds, run.start, min(expect, target - darts) / acc_rate
