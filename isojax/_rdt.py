@@ -214,6 +214,50 @@ def _crossing(p0, p1, keys, corners, org0, h, dims, out):
     return False
 
 
+@numba.njit(cache=True, nogil=True)
+def crossing_parity(p0, p1, keys, corners, org0, h, dims):
+    """Parity of the number of surface crossings along ``p0 -> p1`` (sign changes of the
+    cubic between its knots, per boundary cell walked; a tangency counts twice)."""
+    g0 = np.empty(3)
+    d = np.empty(3)
+    cell = np.empty(3, np.int64)
+    step = np.empty(3, np.int64)
+    tmax = np.empty(3)
+    tdel = np.empty(3)
+    knots = np.empty(4)
+    _dda_start(p0, p1, org0, h, g0, d, cell, step, tmax, tdel)
+    odd = False
+    s = 0.0
+    for _ in range(1 << 20):
+        k = _dda_axis(tmax)
+        s1 = min(tmax[k], 1.0)
+        if s1 > s:
+            row = _cell_row(keys, dims, cell[0], cell[1], cell[2])
+            if row >= 0:
+                ds = s1 - s
+                q0, q1, q2, q3 = _cubic(
+                    corners[row],
+                    g0[0] + s * d[0] - cell[0],
+                    g0[1] + s * d[1] - cell[1],
+                    g0[2] + s * d[2] - cell[2],
+                    d[0] * ds,
+                    d[1] * ds,
+                    d[2] * ds,
+                )
+                m = _knots(q0, q1, q2, q3, knots)
+                neg = _poly(q0, q1, q2, q3, knots[0]) < 0.0
+                for kk in range(1, m):
+                    nxt = _poly(q0, q1, q2, q3, knots[kk]) < 0.0
+                    odd ^= nxt != neg
+                    neg = nxt
+            s = s1
+        if s1 >= 1.0:
+            break
+        cell[k] += step[k]
+        tmax[k] += tdel[k]
+    return odd
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0, a1):
     """Restricted-Delaunay facets found from each sample (index = rank).
@@ -224,24 +268,27 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
     The points of it nearer to ``a, b, c`` than to any other neighbour form an
     interval (each neighbour ``q`` cuts it by a linear inequality in ``t``);
     restricted to ``|t| <= sqrt(rho^2 - R^2)`` this is the part of the dual
-    Voronoi edge within ``rho`` of its samples. The facet is kept iff the surface
-    crosses it; it is oriented so that its normal has the sign ``sign`` against
-    the gradient at the first crossing.
+    Voronoi edge within ``rho`` of its samples. The facet is written iff the surface
+    crosses it, with ``odd`` set iff it crosses an odd number of times (the facets
+    of the mesh, see :mod:`isojax.delaunay`); it is oriented so that its normal has
+    the sign ``sign`` against the gradient at the first crossing.
 
     Cocircular ties (``q`` on the triple's circumcircle, in its plane) are broken
     by symbolic perturbation: the lowest-ranked of the four is lifted, which keeps
     the two triangles on the diagonal that avoids it.
 
     Samples ``a0 <= a < a1`` are processed. Returns ``(out (m, cap, 3), count (m,),
-    crossings (m, cap, 3), segments (m, cap, 6))`` for ``m = a1 - a0``: the segments are
-    the ends of each facet's dual Voronoi edge within ``rho`` (refinement counts all of
-    its crossings); ``count`` may exceed ``cap`` (then only ``cap`` facets were written).
+    crossings (m, cap, 3), segments (m, cap, 6), odd (m, cap))`` for ``m = a1 - a0``: the
+    segments are the ends of each facet's dual Voronoi edge within ``rho`` (refinement
+    counts all of its crossings); ``count`` may exceed ``cap`` (then only ``cap`` facets
+    were written).
     """
     m = a1 - a0
     out = np.full((m, cap, 3), -1, np.int64)
     xs = np.zeros((m, cap, 3))
     segs = np.zeros((m, cap, 6))
     count = np.zeros(m, np.int64)
+    odd = np.zeros((m, cap), np.bool_)
     for ia in numba.prange(m):
         a = a0 + ia
         lo_n, hi_n = ptr[a], ptr[a + 1]
@@ -336,6 +383,7 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
                 count[ia] = k + 1
                 if k >= cap:
                     continue
+                odd[ia, k] = crossing_parity(seg0, seg1, keys, corners, org0, h, dims)
                 flip = sign * (n0 * hit[3] + n1 * hit[4] + n2 * hit[5]) < 0.0
                 out[ia, k, 0] = a
                 out[ia, k, 1] = c if flip else b
@@ -346,4 +394,4 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
                 for m3 in range(3):
                     segs[ia, k, m3] = seg0[m3]
                     segs[ia, k, 3 + m3] = seg1[m3]
-    return out, count, xs, segs
+    return out, count, xs, segs, odd

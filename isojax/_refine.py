@@ -262,12 +262,14 @@ def _component_topology(faces: np.ndarray, label: np.ndarray, k: int):
     return euler.astype(np.int64), ~open_
 
 
-def _topology_check(pts, faces, own_label, probes, dist, near_box, local_ok):
-    """Components whose mesh has the wrong topology, and the probes to insert on them.
+def _topology_check(pts, fc, cells, own_label, probes, dist, near_box, local_ok):
+    """Components whose mesh has the wrong topology, and the points to insert on them.
 
     Local violations are fixed first (they usually are the cause): with any left
-    (``local_ok`` false) the components are only compared, and nothing is inserted.
+    (``local_ok`` false; samples in no triangle do not count) the components are only
+    compared, and nothing is inserted.
     """
+    faces = fc.faces
     k = probes.components
     nf = faces.shape[0]
     fl = own_label[faces]
@@ -303,6 +305,16 @@ def _topology_check(pts, faces, own_label, probes, dist, near_box, local_ok):
     gap = _TriangleGrid(pts, faces).distance(probes.points[idx])
     lost = idx[gap > _FAR_ON_WRONG * dist[idx]]
     xs, ds = [probes.points[lost]], [dist[lost]]
+    # a thin tube or sheet between a facet's vertices: its Voronoi edge crosses the
+    # surface an even number of times (so the facet is not in the mesh)
+    ev = fc.even_faces[wrong[own_label[fc.even_faces[:, 0]]]]
+    if ev.shape[0]:
+        _, far = voronoi_edge_crossings(
+            ev, fc.even_segments[wrong[own_label[fc.even_faces[:, 0]]]], pts,
+            cells.keys, cells.vals, cells.org0, cells.h, cells.dims,
+        )  # fmt: skip
+        xs.append(far[:, :3])
+        ds.append(far[:, 3])
     # a handle or tunnel inside one Voronoi cell, or through one Voronoi facet: the
     # restricted Voronoi cell of a sample, traced on the fine marching-cubes mesh (each
     # vertex in the cell of its nearest sample), is not a disk (Euler characteristic <= 0)
@@ -391,22 +403,24 @@ def _largest_ball(group: np.ndarray, facet: np.ndarray, dface: np.ndarray) -> np
     return facet[order][first]
 
 
-def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
-    """Violations per kind of one RDT, and candidate points ``(x, d, kind)`` to insert.
+def analyse(pts, fc, cells, near_box, probes, ratio):
+    """Violations per kind of one RDT (``fc``, :class:`isojax.delaunay.Facets`), and
+    candidate points ``(x, d, kind)`` to insert.
 
     ``near_box(x)`` says which points lie where the surface is cut by the volume's box
     (edges there may bound the mesh, fans there may be open).
     """
+    faces, xs = fc.faces, fc.crossings
     n = pts.shape[0]
     cand_x, cand_d, cand_k = [], [], []
     counts = dict.fromkeys(KINDS, 0)
     nf = faces.shape[0]
     dface = np.linalg.norm(xs - pts[faces[:, 0]], axis=1) if nf else np.zeros(0)
 
-    # Voronoi edges that cross the surface more than once
+    # Voronoi edges of the mesh's facets that cross the surface more than once
     if nf:
         cnt, far = voronoi_edge_crossings(
-            faces, segs, pts, cells.keys, cells.vals, cells.org0, cells.h, cells.dims
+            faces, fc.segments, pts, cells.keys, cells.vals, cells.org0, cells.h, cells.dims
         )
         multi = cnt > 1
         counts["voronoi_edge"] = int(multi.sum())
@@ -481,8 +495,9 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
     # components meshed with the wrong topology although every local check passes
     if probes is not None and probes.points.shape[0] and nf:
         wrong, tx, td = _topology_check(
-            pts, faces, own_label, probes, dist, near_box, local_ok=not any(counts.values())
-        )
+            pts, fc, cells, own_label, probes, dist, near_box,
+            local_ok=not (counts["voronoi_edge"] or counts["edge"] or counts["orientation"]),
+        )  # fmt: skip
         counts["topology"] = int(wrong.sum())
         cand_x.append(tx)
         cand_d.append(td)
@@ -505,6 +520,85 @@ def analyse(pts, faces, xs, segs, cells, near_box, probes, ratio):
     else:
         cx, cd, ck = np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64)
     return counts, cx, cd, ck
+
+
+def _circumcentres(t: np.ndarray) -> np.ndarray:
+    """Circumcentres of triangles ``t`` (m, 3, 3)."""
+    a, b = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    n = np.cross(a, b)
+    la, lb = np.sum(a * a, axis=1), np.sum(b * b, axis=1)
+    num = la[:, None] * np.cross(b, n) + lb[:, None] * np.cross(n, a)
+    return t[:, 0] + num / (2.0 * np.maximum(np.sum(n * n, axis=1), 1e-300))[:, None]
+
+
+def _min_angles(t: np.ndarray) -> np.ndarray:
+    """Smallest angle (degrees) of triangles ``t`` (m, 3, 3)."""
+    out = np.full(t.shape[0], 180.0)
+    for i in range(3):
+        u, v = t[:, (i + 1) % 3] - t[:, i], t[:, (i + 2) % 3] - t[:, i]
+        nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
+        c = np.sum(u * v, axis=1) / np.maximum(nu * nv, 1e-300)
+        out = np.minimum(out, np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return out
+
+
+def attach_isolated(pts, faces, reach):
+    """Split a face by each sample that lies in no triangle; returns ``(faces, split)``.
+
+    Such a sample ``p`` is a cap: its restricted Voronoi cell is bounded by one Voronoi
+    facet, so no Voronoi edge of its cell crosses the surface and every Delaunay
+    tetrahedron at ``p`` lies on one side. The mesh is the boundary between the Delaunay
+    tetrahedra with inside and with outside circumcentres (:mod:`isojax.delaunay`); moving
+    one tetrahedron ``(p, a, b, c)`` with ``abc`` a mesh face to the other side glues a
+    ball along one disk, which keeps the topology, and replaces ``abc`` by the three
+    triangles ``abp, bcp, cap``: a face split, so the mesh stays a closed oriented
+    manifold. ``(p, a, b, c)`` must be a Delaunay tetrahedron (empty circumsphere, checked
+    against every sample); among the faces within ``2 reach[p]`` that qualify, the split
+    with the largest smallest angle is taken. Samples with none stay isolated.
+    """
+    n = pts.shape[0]
+    faces = faces.copy()
+    split = 0
+    tree = cKDTree(pts)
+    for _ in range(4):  # two samples may want one face: the second retries with the new faces
+        used = np.zeros(n, bool)
+        used[faces.ravel()] = True
+        lone = np.flatnonzero(~used)
+        if lone.size == 0 or faces.shape[0] == 0:
+            break
+        centre = pts[faces].mean(axis=1)
+        near = cKDTree(centre).query_ball_point(pts[lone], 2.0 * reach[lone])
+        taken = np.zeros(faces.shape[0], bool)
+        new = []
+        for p, cand in zip(lone, near):
+            best, best_angle = -1, -1.0
+            for f in cand:
+                if taken[f]:
+                    continue
+                a, b, c = faces[f]
+                q = pts[[p, a, b, c]]
+                m = q[1:] - q[0]
+                det = np.linalg.det(m)
+                if abs(det) <= 1e-12 * np.prod(np.linalg.norm(m, axis=1)):
+                    continue  # flat: no tetrahedron
+                x = q[0] + np.linalg.solve(m, 0.5 * np.sum(m * m, axis=1))
+                rad = np.linalg.norm(x - q[0])
+                inner = tree.query_ball_point(x, rad * (1.0 - 1e-9))
+                if any(i not in (p, a, b, c) for i in inner):
+                    continue  # not Delaunay
+                tri = np.array([[a, b, p], [b, c, p], [c, a, p]])
+                angle = float(_min_angles(pts[tri]).min())
+                if angle > best_angle:
+                    best, best_angle = f, angle
+            if best >= 0:
+                taken[best] = True
+                a, b, c = faces[best]
+                new.append([[a, b, p], [b, c, p], [c, a, p]])
+        if not new:
+            break
+        split += len(new)
+        faces = np.concatenate([faces[~taken], np.concatenate(new)])
+    return faces, split
 
 
 def select(pts, cx, cd, tol: float, banned=None, smallest: float = 0.0) -> np.ndarray:

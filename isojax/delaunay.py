@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import NamedTuple
 
 import numpy as np
 import trimesh
@@ -228,13 +229,12 @@ def restricted_delaunay(
     def near_box(x):
         return _R.near_open_side(x, cells.org0, cells.hi, sides, margin)
 
-    faces, xs, segs = _triangulate(pts, rho, uniform, cells, sign)
+    fc = _triangulate(pts, rho, uniform, cells, sign)
     report = None
     if refine:
         limit = _check_max_points(max_points, n)
-        pts, faces, xs, report = _refine_loop(
-            pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside, limit, t0
-        )
+        pts, fc, report = _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit)
+    faces, xs = fc.faces, fc.crossings
 
     mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
     mesh.metadata.update(_topology(faces, pts.shape[0], pts, near_box))
@@ -263,9 +263,24 @@ def _check_max_points(max_points, n: int) -> int:
     return int(max_points)
 
 
-def _triangulate(pts, rho, uniform, cells, sign):
-    """Restricted Delaunay facets of ``pts`` with per-sample reach ``rho``: faces, crossings
-    and the ends of each facet's dual Voronoi edge within reach."""
+class Facets(NamedTuple):
+    """Delaunay facets whose dual Voronoi edge meets the surface.
+
+    ``faces`` (crossed an odd number of times: the mesh), their first ``crossings`` and
+    the ``segments`` of their Voronoi edges within reach; ``even_faces`` and
+    ``even_segments``: those crossed a positive even number of times (not in the mesh;
+    refinement counts them as topological-ball violations).
+    """
+
+    faces: np.ndarray
+    crossings: np.ndarray
+    segments: np.ndarray
+    even_faces: np.ndarray
+    even_segments: np.ndarray
+
+
+def _triangulate(pts, rho, uniform, cells, sign) -> Facets:
+    """Restricted Delaunay facets of ``pts`` with per-sample reach ``rho``."""
     n = pts.shape[0]
     order = np.lexsort((np.arange(n), -rho))  # rank: reach descending, then index
     rank = np.empty(n, np.int64)
@@ -278,12 +293,12 @@ def _triangulate(pts, rho, uniform, cells, sign):
     nbr = rank[nbr0[gather]]
     pr, rr = pts[order], rho[order]
 
-    faces, xs, segs = [], [], []
+    faces, xs, segs, odd = [], [], [], []
     for a0 in range(0, n, _CHUNK):
         a1 = min(n, a0 + _CHUNK)
         cap = _CAP
         while True:
-            out, cnt, x, sg = _facets(
+            out, cnt, x, sg, od = _facets(
                 pr, rr, ptr, nbr, cells.keys, cells.vals, cells.org0, cells.h, cells.dims,
                 sign, cap, _TIE, a0, a1,
             )  # fmt: skip
@@ -294,13 +309,15 @@ def _triangulate(pts, rho, uniform, cells, sign):
         faces.append(out[keep])
         xs.append(x[keep])
         segs.append(sg[keep])
+        odd.append(od[keep])
     faces = order[np.concatenate(faces)] if faces else np.zeros((0, 3), np.int64)
     xs = np.concatenate(xs) if xs else np.zeros((0, 3))
     segs = np.concatenate(segs) if segs else np.zeros((0, 6))
-    return faces, xs, segs
+    odd = np.concatenate(odd) if odd else np.zeros(0, bool)
+    return Facets(faces[odd], xs[odd], segs[odd], faces[~odd], segs[~odd])
 
 
-def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside, limit, t0):
+def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
     """Insert surface points until the RDT has the topological ball property (``_refine``)."""
     from .quality import marching_cubes
 
@@ -320,18 +337,18 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
     banned = np.zeros((0, 3))
     best = None  # the round with the fewest violations: refinement never returns a worse mesh
     while True:
-        counts, cx, cd, ck = _R.analyse(pts, faces, xs, segs, cells, near_box, probes, _R.RATIO)
+        counts, cx, cd, ck = _R.analyse(pts, fc, cells, near_box, probes, _R.RATIO)
         if found is None:
             found = dict(counts)
         left = sum(counts[k] for k in _R.KINDS)
         score = (left, counts["quality"])  # topology first, then shape
         if best is None or score < best[0]:
-            best = (score, counts, pts, faces, xs)
+            best = (score, counts, pts, fc)
         if (left == 0 and counts["quality"] == 0) or rounds >= _R._MAX_ROUNDS:
             break
         # an inserted point left in no triangle is taken out again, for good
         used = np.zeros(pts.shape[0], bool)
-        used[faces.ravel()] = True
+        used[fc.faces.ravel()] = True
         drop = np.flatnonzero(~used[n0:]) + n0
         if drop.size:
             banned = np.concatenate([banned, pts[drop]])
@@ -345,14 +362,27 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
         keep[drop] = False
         pts = np.concatenate([pts[keep], cx[take]])
         cap = np.concatenate([cap[keep], np.full(take.size, float(rho.max()))])
-        faces, xs, segs = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
+        fc = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
     names = (*_R.KINDS, "quality")
-    _, counts, pts, faces, xs = best
+    _, counts, pts, fc = best
+    faces, split = _R.attach_isolated(pts, fc.faces, _R.reach(pts, np.full(pts.shape[0], rho.max())))
+    if split:
+        old = {tuple(f) for f in fc.faces.tolist()}
+        is_new = np.array([tuple(f) not in old for f in faces.tolist()])
+        xs = np.empty((faces.shape[0], 3))
+        segs = np.empty((faces.shape[0], 6))
+        at = {tuple(f): i for i, f in enumerate(fc.faces.tolist())}
+        keep = np.array([at[tuple(f)] for f in faces[~is_new].tolist()], np.int64)
+        xs[~is_new], segs[~is_new] = fc.crossings[keep], fc.segments[keep]
+        cc = _R._circumcentres(pts[faces[is_new]])
+        xs[is_new] = cc  # the triangle's own smallest ball: quality judges its angles
+        segs[is_new] = np.concatenate([cc, cc], axis=1)  # no Voronoi edge to count
+        fc = fc._replace(faces=faces, crossings=xs, segments=segs)
+        counts, *_ = _R.analyse(pts, fc, cells, near_box, probes, _R.RATIO)
     left = {k: int(v) for k, v in counts.items()}
     return (
         pts,
-        faces,
-        xs,
+        fc,
         dict(
             refine=True,
             inserted=int(pts.shape[0] - n0),
@@ -362,6 +392,7 @@ def _refine_loop(pts, rho, faces, xs, segs, cells, sign, near_box, surf, inside,
             rounds=rounds,
             certified=all(left[k] == 0 for k in _R.KINDS),
             removed=int(banned.shape[0]),
+            attached=int(split),
             probe_components=probes.components,
         ),
     )

@@ -16,6 +16,7 @@ from skimage.measure import marching_cubes
 
 import isojax
 from isojax import _refine
+from isojax.delaunay import Facets
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
@@ -73,7 +74,7 @@ def test_random_field_report_and_never_worse_than_plain():
     Refinement does not yet certify this input (see the module notes of isojax._refine):
     this test checks what holds today, not the issue's full target.
     """
-    vol = random_field(32, seed=1)
+    vol = random_field(32, seed=2)  # (seed 1's plain mesh is exact already)
     surf = isojax.isosurface(vol, 0.0)
     pd, info = isojax.poisson_disk(jax.random.key(0), surf, radius=0.03)
     assert info.maximal
@@ -125,6 +126,13 @@ def test_random_field_certified_with_marching_cubes_topology():
     assert min_angle(mesh) >= 26.0 - 1e-6
 
 
+def _facets(faces):
+    """A mesh as refinement sees it, with no facet crossed an even number of times."""
+    faces = np.asarray(faces, np.int64)
+    m = faces.shape[0]
+    return Facets(faces, np.zeros((m, 3)), np.zeros((m, 6)), np.zeros((0, 3), np.int64), np.zeros((0, 6)))
+
+
 def test_topology_check_sees_a_lost_handle():
     """A torus meshed as if it were a sphere is caught: a wrong Euler characteristic on a
     closed component is a ``topology`` violation even when every local check passes."""
@@ -136,7 +144,7 @@ def test_topology_check_sees_a_lost_handle():
     own = probes.label[probes.tree.query(pts)[1]]
     dist = cKDTree(pts).query(probes.points)[0]
     wrong, x, d = _refine._topology_check(
-        pts, np.asarray(ball.faces), own, probes, dist, lambda q: np.zeros(len(q), bool), True
+        pts, _facets(ball.faces), None, own, probes, dist, lambda q: np.zeros(len(q), bool), True
     )
     assert wrong.tolist() == [True]
     # control: the marching-cubes mesh itself is right
@@ -145,7 +153,7 @@ def test_topology_check_sees_a_lost_handle():
     own = probes.label[probes.tree.query(mv)[1]]
     dist = cKDTree(mv).query(probes.points)[0]
     wrong, _, _ = _refine._topology_check(
-        mv, mf, own, probes, dist, lambda q: np.zeros(len(q), bool), True
+        mv, _facets(mf), None, own, probes, dist, lambda q: np.zeros(len(q), bool), True
     )
     assert not wrong.any()
 
