@@ -67,7 +67,9 @@ def _insert(keys, head, nxt, pts, cls, q, o, inv):
     """Put sample ``q`` (its point and class already stored) into its cell."""
     c = cls[q]
     iv = inv[c]
-    key = _key(c, _cell(pts[q, 0], o[0], iv), _cell(pts[q, 1], o[1], iv), _cell(pts[q, 2], o[2], iv))
+    key = _key(
+        c, _cell(pts[q, 0], o[0], iv), _cell(pts[q, 1], o[1], iv), _cell(pts[q, 2], o[2], iv)
+    )
     s = _find(keys, key)
     if keys[s] == _EMPTY:
         keys[s] = key

@@ -365,7 +365,9 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
         fc = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
     names = (*_R.KINDS, "quality")
     _, counts, pts, fc = best
-    faces, split = _R.attach_isolated(pts, fc.faces, _R.reach(pts, np.full(pts.shape[0], rho.max())))
+    faces, split = _R.attach_isolated(
+        pts, fc.faces, _R.reach(pts, np.full(pts.shape[0], rho.max()))
+    )
     if split:
         old = {tuple(f) for f in fc.faces.tolist()}
         is_new = np.array([tuple(f) not in old for f in faces.tolist()])

@@ -5,6 +5,8 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.spatial import Delaunay
 
 import isojax
@@ -292,3 +294,95 @@ def test_deterministic(key):
     a, b = restricted_delaunay(pd, surf), restricted_delaunay(pd, surf)
     assert np.array_equal(a.faces, b.faces)
     jax.block_until_ready(surf.corners)
+
+
+# ------------------------------------------------------------------ closed by construction
+
+
+def _random_field(n, seed, sigma):
+    """A smooth random field, windowed to +1 at the border (every surface closes)."""
+    import scipy.ndimage as ndi
+
+    rng = np.random.default_rng(seed)
+    f = ndi.gaussian_filter(rng.normal(size=(n, n, n)), sigma)
+    f /= f.std()
+    x = np.linspace(-1, 1, n)
+    d = np.max(np.abs(np.stack(np.meshgrid(x, x, x, indexing="ij"))), axis=0)
+    w = np.clip((0.9 - d) / 0.2, 0, 1)
+    return isojax.Volume((w * f + (1 - w)).astype(np.float32), spacing=1.0 / (n - 1))
+
+
+def _inside_tetrahedra_boundary(pts, vol):
+    """Oracle: qhull's Delaunay tetrahedra labelled by the field's sign at their
+    circumcentres (outside the box and beyond the hull: outside); the facets between an
+    inside and an outside tetrahedron."""
+    from scipy.ndimage import map_coordinates
+
+    tri = Delaunay(pts)
+    t = pts[tri.simplices]
+    a = t[:, 1:] - t[:, :1]
+    cc = t[:, 0] + np.linalg.solve(a, 0.5 * np.sum(a * a, axis=2)[..., None])[..., 0]
+    g = (cc - np.asarray(vol.origin)) / np.asarray(vol.spacing)
+    f = map_coordinates(np.asarray(vol.values, np.float64), g.T, order=1, mode="nearest")
+    inside = f < 0.0
+    out = set()
+    for i, nb in enumerate(tri.neighbors):
+        for j in range(4):
+            k = nb[j]
+            if inside[i] != (inside[k] if k >= 0 else False):
+                out.add(tuple(sorted(np.delete(tri.simplices[i], j).tolist())))
+    return out
+
+
+def test_mesh_is_the_boundary_of_the_inside_delaunay_tetrahedra(key):
+    """The mesh is exactly the boundary of the union of the Delaunay tetrahedra whose
+    circumcentre (Voronoi vertex) is inside, from a full 3-D Delaunay (qhull): a facet's
+    Voronoi edge crosses the surface an odd number of times iff its two ends lie on
+    opposite sides, and every crossing is within reach (maximality). Such a boundary is
+    closed and oriented. Negative control: the facets crossed at all (the rule before)
+    are not that set, and leave holes or non-manifold edges on this field."""
+    vol = _random_field(48, 0, 2.5)  # the issue's field: holes under the old rule
+    pd, surf = _mps(key, vol, 0.02)
+    mesh = restricted_delaunay(pd, surf)
+    ours = {tuple(sorted(f)) for f in mesh.faces.tolist()}
+    oracle = _inside_tetrahedra_boundary(pd.points, vol)
+    assert ours == oracle, (len(ours - oracle), len(oracle - ours))
+    md = mesh.metadata
+    assert md["boundary_edges"] == 0 and mesh.is_winding_consistent
+    _, q1, _ = _angles_q(mesh)
+    assert np.degrees(mesh.face_angles).min() >= 30 - 1e-4  # every face has a surface ball
+    # negative control: any crossing (odd or even)
+    cells = _Cells(surf)
+    rho = np.full(len(pd), pd.radius * pd.scale * isojax.delaunay._REACH)
+    fc = isojax.delaunay._triangulate(pd.points, rho, True, cells, 1.0)
+    crossed = np.concatenate([fc.faces, fc.even_faces])
+    assert len(fc.even_faces) > 0
+    assert {tuple(sorted(f)) for f in crossed.tolist()} != oracle
+    e = np.sort(crossed[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, mult = np.unique(e, axis=0, return_counts=True)
+    assert np.any(mult != 2)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    sigma=st.floats(1.5, 3.0),
+    radius=st.sampled_from([0.03, 0.045, 0.06]),
+)
+def test_plain_mesh_is_a_closed_oriented_cycle(seed, sigma, radius):
+    """On any smooth random field, the plain mesh has no boundary edge, every edge has an
+    even number of triangles and is traversed equally often each way (the boundary of a
+    union of tetrahedra), and every angle keeps the theorem's 30 deg."""
+    vol = _random_field(24, seed, sigma)
+    pd, surf = _mps(jax.random.key(seed), vol, radius)
+    mesh = restricted_delaunay(pd, surf)
+    f = mesh.faces
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, mult = np.unique(e, axis=0, return_counts=True)
+    assert np.all(mult % 2 == 0) and mesh.metadata["boundary_edges"] == 0
+    d = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    n = len(mesh.vertices)
+    fwd = np.bincount(d[:, 0] * n + d[:, 1], minlength=n * n)
+    assert np.array_equal(fwd, np.bincount(d[:, 1] * n + d[:, 0], minlength=n * n))
+    if len(f):
+        assert np.degrees(mesh.face_angles).min() >= 30 - 1e-4

@@ -130,7 +130,9 @@ def _facets(faces):
     """A mesh as refinement sees it, with no facet crossed an even number of times."""
     faces = np.asarray(faces, np.int64)
     m = faces.shape[0]
-    return Facets(faces, np.zeros((m, 3)), np.zeros((m, 6)), np.zeros((0, 3), np.int64), np.zeros((0, 6)))
+    return Facets(
+        faces, np.zeros((m, 3)), np.zeros((m, 6)), np.zeros((0, 3), np.int64), np.zeros((0, 6))
+    )
 
 
 def test_topology_check_sees_a_lost_handle():
@@ -329,3 +331,42 @@ def test_headsq_closed_exact(key):
     md = mesh.metadata
     assert _tbp(md) <= sum(md["violations"][k] for k in _refine.KINDS)
     assert md["probe_components"] == mc_topology(vol, level)[0]
+
+
+def test_attach_isolated_splits_a_delaunay_face():
+    """Samples in no triangle are attached by splitting a face whose tetrahedron with the
+    sample is Delaunay (empty circumsphere, checked by brute force): no edge changes its
+    number of triangles, the winding stays consistent and the topology is the same.
+    Control: a point far from every face stays isolated."""
+    vol = random_field(32, seed=3)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.03)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    far = np.asarray(mesh.vertices).mean(axis=0) + 10.0
+    pts, faces = np.vstack([mesh.vertices, far]), np.asarray(mesh.faces)
+    n = len(pts)
+    lone = np.setdiff1d(np.arange(n), faces.ravel())
+    assert len(lone) == 4  # three samples in no triangle, and the far point
+    f2, split = _refine.attach_isolated(pts, faces, _refine.reach(pts, np.full(n, pd.radius)))
+    assert split == 3
+    assert np.setdiff1d(np.arange(n), f2.ravel()).tolist() == [n - 1]
+    assert topology(f2, n) == topology(faces, n)
+    m0, m1 = trimesh.Trimesh(pts, faces, process=False), trimesh.Trimesh(pts, f2, process=False)
+    assert m1.is_winding_consistent == m0.is_winding_consistent
+
+    def multiplicity(f):
+        e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        return np.bincount(np.bincount(np.unique(e, axis=0, return_inverse=True)[1].ravel()))
+
+    assert (
+        multiplicity(f2)[1] == 0
+        and multiplicity(f2)[3:].tolist() == multiplicity(faces)[3:].tolist()
+    )
+    for p in lone[:3]:
+        t = np.unique(f2[np.any(f2 == p, axis=1)])
+        assert len(t) == 4  # p and the face it split
+        q = pts[t]
+        x = q[0] + np.linalg.solve(q[1:] - q[0], 0.5 * np.sum((q[1:] - q[0]) ** 2, axis=1))
+        rad = np.linalg.norm(x - q[0])
+        others = np.setdiff1d(np.arange(n), t)
+        assert np.linalg.norm(pts[others] - x, axis=1).min() >= rad * (1 - 1e-9)
