@@ -96,6 +96,11 @@ class _Cells:
 
     def residual(self, pts: np.ndarray) -> np.ndarray:
         """``|F(p) - c|`` relative to the cell's value range; inf outside boundary cells."""
+        val, spread = self.value(pts)
+        return np.abs(val) / np.maximum(spread, 1e-300)
+
+    def value(self, pts: np.ndarray):
+        """``F(p) - c`` and the cell's value range; NaN and inf outside boundary cells."""
         g = (pts - self.org0) / self.h
         ijk = np.clip(np.floor(g).astype(np.int64), 0, self.dims - 1)
         keys = ijk[:, 0] + self.dims[0] * (ijk[:, 1] + self.dims[1] * ijk[:, 2])
@@ -107,8 +112,7 @@ class _Cells:
         fx = [f[:, i] * (1 - x) + f[:, i + 1] * x for i in (0, 2, 4, 6)]
         fy = [fx[0] * (1 - y) + fx[1] * y, fx[2] * (1 - y) + fx[3] * y]
         val = fy[0] * (1 - z) + fy[1] * z
-        spread = np.ptp(f, axis=1)
-        return np.where(found, np.abs(val) / np.maximum(spread, 1e-300), np.inf)
+        return np.where(found, val, np.nan), np.where(found, np.ptp(f, axis=1), np.inf)
 
 
 def _neighbours(pts: np.ndarray, reach: np.ndarray, uniform: bool):
@@ -336,6 +340,7 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
     rounds = 0
     banned = np.zeros((0, 3))
     best = None  # the round with the fewest violations: refinement never returns a worse mesh
+    fc, moved, split = _repair(pts, fc, cells, sign, float(rho.max()))
     while True:
         counts, cx, cd, ck = _R.analyse(pts, fc, cells, near_box, probes, _R.RATIO)
         if found is None:
@@ -343,9 +348,12 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
         left = sum(counts[k] for k in _R.KINDS)
         score = (left, counts["quality"])  # topology first, then shape
         if best is None or score < best[0]:
-            best = (score, counts, pts, fc)
+            best = (score, counts, pts, fc, moved, split)
+            best_round = rounds
         if (left == 0 and counts["quality"] == 0) or rounds >= _R._MAX_ROUNDS:
             break
+        if rounds - best_round >= _R._PATIENCE:
+            break  # no better round for a while: insertions chase a crease or a pinch
         # an inserted point left in no triangle is taken out again, for good
         used = np.zeros(pts.shape[0], bool)
         used[fc.faces.ravel()] = True
@@ -363,24 +371,9 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
         pts = np.concatenate([pts[keep], cx[take]])
         cap = np.concatenate([cap[keep], np.full(take.size, float(rho.max()))])
         fc = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
+        fc, moved, split = _repair(pts, fc, cells, sign, float(rho.max()))
     names = (*_R.KINDS, "quality")
-    _, counts, pts, fc = best
-    faces, split = _R.attach_isolated(
-        pts, fc.faces, _R.reach(pts, np.full(pts.shape[0], rho.max()))
-    )
-    if split:
-        old = {tuple(f) for f in fc.faces.tolist()}
-        is_new = np.array([tuple(f) not in old for f in faces.tolist()])
-        xs = np.empty((faces.shape[0], 3))
-        segs = np.empty((faces.shape[0], 6))
-        at = {tuple(f): i for i, f in enumerate(fc.faces.tolist())}
-        keep = np.array([at[tuple(f)] for f in faces[~is_new].tolist()], np.int64)
-        xs[~is_new], segs[~is_new] = fc.crossings[keep], fc.segments[keep]
-        cc = _R._circumcentres(pts[faces[is_new]])
-        xs[is_new] = cc  # the triangle's own smallest ball: quality judges its angles
-        segs[is_new] = np.concatenate([cc, cc], axis=1)  # no Voronoi edge to count
-        fc = fc._replace(faces=faces, crossings=xs, segments=segs)
-        counts, *_ = _R.analyse(pts, fc, cells, near_box, probes, _R.RATIO)
+    _, counts, pts, fc, moved, split = best
     left = {k: int(v) for k, v in counts.items()}
     return (
         pts,
@@ -395,9 +388,37 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
             certified=all(left[k] == 0 for k in _R.KINDS),
             removed=int(banned.shape[0]),
             attached=int(split),
+            moved_tetrahedra=int(moved),
             probe_components=probes.components,
         ),
     )
+
+
+def _repair(pts, fc: Facets, cells, sign, r: float):
+    """Non-manifold edges made manifold, then samples in no triangle attached
+    (:func:`isojax._refine.repair_edges`, :func:`isojax._refine.attach_isolated`)."""
+    reach = _R.reach(pts, np.full(pts.shape[0], r))
+    faces, moved = _R.repair_edges(pts, fc.faces, cells, sign, reach)
+    faces, split = _R.attach_isolated(pts, faces, reach)
+    if moved or split:
+        fc = _with_faces(fc, faces, pts)
+    return fc, moved, split
+
+
+def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
+    """``fc`` with the mesh's faces replaced; a new face (not a restricted Delaunay facet)
+    gets its own circumcentre as its ball (refinement's shape test then judges its angles)
+    and no Voronoi edge."""
+    at = {tuple(f): i for i, f in enumerate(fc.faces.tolist())}
+    old = np.array([at.get(tuple(f), -1) for f in faces.tolist()], np.int64)
+    is_new = old < 0
+    xs = np.empty((faces.shape[0], 3))
+    segs = np.empty((faces.shape[0], 6))
+    xs[~is_new], segs[~is_new] = fc.crossings[old[~is_new]], fc.segments[old[~is_new]]
+    cc = _R._circumcentres(pts[faces[is_new]])
+    xs[is_new] = cc
+    segs[is_new] = np.concatenate([cc, cc], axis=1)
+    return fc._replace(faces=faces, crossings=xs, segments=segs)
 
 
 def _topology(faces: np.ndarray, n: int, pts: np.ndarray, near_box) -> dict:
