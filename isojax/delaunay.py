@@ -16,17 +16,31 @@ cospherical ones (spheres) need no special care:
    normal, each neighbour ``q`` is farther than the vertices on a half-line
    (``|x - q|^2 - |x - a|^2`` is linear in ``t``), so the dual Voronoi edge near
    the triangle is an interval, cut to ``|t| <= sqrt(r^2 - R^2)``.
-3. The facet is kept iff the trilinear surface crosses that interval, found
-   exactly: along a segment the interpolant is a cubic in each voxel.
+3. The crossings of the trilinear surface with that interval are found exactly:
+   along a segment the interpolant is a cubic in each voxel. Every crossing of
+   the whole Voronoi edge lies in the interval (by 1.), so their number's parity
+   is the whole edge's.
+4. The facet is kept iff that number is odd: iff the edge's two ends, the
+   circumcentres of the facet's two Delaunay tetrahedra, lie on opposite sides.
+   The mesh is therefore the boundary of the union of the Delaunay tetrahedra
+   whose circumcentre is inside (as in CGAL's Mesh_3): closed and consistently
+   oriented by construction, whatever the sample. Where the topological ball
+   property holds every crossed edge is crossed once, and this is the restricted
+   Delaunay triangulation; elsewhere (a Voronoi edge through a sheet or tube
+   thinner than ``r``) a facet crossed twice would make a hole or a non-manifold
+   edge, and is left out instead (``Facets.even_faces``, for refinement).
 
-Because the crossing is within ``r`` of the vertices and samples are ``>= r``
+Because some crossing is within ``r`` of the vertices and samples are ``>= r``
 apart, every kept triangle has circumradius ``R <= r`` and edges ``>= r``: its
 angles lie in ``[30°, 120°]`` and its edges in ``[r, 2r]`` (docs/design.md §7). Each
 facet is oriented so that its normal points out of the ``inside`` region at its
-crossing. Where the surface has no feature size at the scale of ``r`` (features
-thinner than about ``r``; in noisy CT also near-pinches at saddles close to the
-level and sharp creases across voxel faces) a Voronoi cell spans two sheets and
-non-manifold edges appear; they are counted in ``mesh.metadata``, not hidden.
+first crossing (for an odd count, the side its far end is on). Where the surface
+has no feature size at the scale of ``r`` (features thinner than about ``r``; in
+noisy CT also near-pinches at saddles close to the level and sharp creases across
+voxel faces) inside tetrahedra can touch along an edge or at a vertex, and a
+sample's cell can hold no Voronoi vertex of the other side (the sample is then
+in no triangle); these are counted in ``mesh.metadata``, not hidden, and
+``refine=True`` removes them (:mod:`isojax._refine`).
 
 Adaptive samplings use a per-sample reach ``rho_a``: the largest radius among
 the samples within ``2 r_a``. Where the radius field changes faster than that,
@@ -43,7 +57,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from . import _frame
+from . import _frame, _repair
 from . import _kernels as K
 from . import _refine as _R
 from ._rdt import facets as _facets
@@ -173,11 +187,16 @@ def restricted_delaunay(
     refine : bool
         Off by default: insert exact surface points where the topological ball
         property fails (:mod:`isojax._refine`), and then where a triangle's angles
-        drop below 26°, until no violation is left or the budget is spent, keeping
-        the round with the fewest. ``certified`` means closed, manifold, oriented,
-        every sample used and marching cubes' topology per component. It certifies
-        most smooth fields; near a saddle whose value is almost the level
-        (CT scans) it may not. ``False`` is the paper's plain construction.
+        drop below 26°; make non-manifold edges manifold by moving Delaunay
+        tetrahedra across the mesh, and attach samples in no triangle by splitting
+        a Delaunay face; repeat until no violation is left, the budget is spent or
+        12 rounds bring no better mesh, keeping the best round. ``certified``
+        means closed, manifold, oriented, every sample used and marching cubes'
+        topology per component. It certifies most smooth fields; on CT scans
+        (creases across voxel faces, pinches at saddles near the level, blobs
+        below ``r``) it may not. ``False`` is the paper's plain construction
+        (facets crossed an odd number of times: the same where the topological
+        ball property holds, and closed and oriented everywhere).
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -193,8 +212,10 @@ def restricted_delaunay(
         ``radius`` (normalised) and ``seconds``. With ``refine``: ``inserted`` (points
         appended after ``pd.points``), ``violations`` (per kind, in the plain mesh),
         ``violations_left`` (in the returned mesh, the round with the fewest),
-        ``inserted_by_kind`` (over all rounds), ``rounds``, ``removed`` and ``certified``
-        (no violation left). Refinement does not yet certify every input.
+        ``inserted_by_kind`` (over all rounds), ``rounds``, ``removed``, ``attached``
+        (samples attached by a face split), ``moved_tetrahedra`` (moved by the edge
+        repair; the faces they make are Delaunay but not restricted Delaunay) and
+        ``certified`` (no violation left). Refinement does not yet certify every input.
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
@@ -340,7 +361,7 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
     rounds = 0
     banned = np.zeros((0, 3))
     best = None  # the round with the fewest violations: refinement never returns a worse mesh
-    fc, moved, split = _repair(pts, fc, cells, sign, float(rho.max()))
+    fc, moved, split = _repaired(pts, fc, cells, sign, float(rho.max()))
     while True:
         counts, cx, cd, ck = _R.analyse(pts, fc, cells, near_box, probes, _R.RATIO)
         if found is None:
@@ -371,7 +392,7 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
         pts = np.concatenate([pts[keep], cx[take]])
         cap = np.concatenate([cap[keep], np.full(take.size, float(rho.max()))])
         fc = _triangulate(pts, _R.reach(pts, cap), False, cells, sign)
-        fc, moved, split = _repair(pts, fc, cells, sign, float(rho.max()))
+        fc, moved, split = _repaired(pts, fc, cells, sign, float(rho.max()))
     names = (*_R.KINDS, "quality")
     _, counts, pts, fc, moved, split = best
     left = {k: int(v) for k, v in counts.items()}
@@ -394,12 +415,12 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
     )
 
 
-def _repair(pts, fc: Facets, cells, sign, r: float):
+def _repaired(pts, fc: Facets, cells, sign, r: float):
     """Non-manifold edges made manifold, then samples in no triangle attached
-    (:func:`isojax._refine.repair_edges`, :func:`isojax._refine.attach_isolated`)."""
+    (:func:`isojax._repair.repair_edges`, :func:`isojax._repair.attach_isolated`)."""
     reach = _R.reach(pts, np.full(pts.shape[0], r))
-    faces, moved = _R.repair_edges(pts, fc.faces, cells, sign, reach)
-    faces, split = _R.attach_isolated(pts, faces, reach)
+    faces, moved = _repair.repair_edges(pts, fc.faces, cells, sign, reach)
+    faces, split = _repair.attach_isolated(pts, faces, reach)
     if moved or split:
         fc = _with_faces(fc, faces, pts)
     return fc, moved, split
@@ -415,7 +436,7 @@ def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
     xs = np.empty((faces.shape[0], 3))
     segs = np.empty((faces.shape[0], 6))
     xs[~is_new], segs[~is_new] = fc.crossings[old[~is_new]], fc.segments[old[~is_new]]
-    cc = _R._circumcentres(pts[faces[is_new]])
+    cc = _repair._circumcentres(pts[faces[is_new]])
     xs[is_new] = cc
     segs[is_new] = np.concatenate([cc, cc], axis=1)
     return fc._replace(faces=faces, crossings=xs, segments=segs)

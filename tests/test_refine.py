@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 import isojax
-from isojax import _refine
+from isojax import _refine, _repair
 from isojax.delaunay import Facets
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -347,7 +347,7 @@ def test_attach_isolated_splits_a_delaunay_face():
     n = len(pts)
     lone = np.setdiff1d(np.arange(n), faces.ravel())
     assert len(lone) == 4  # three samples in no triangle, and the far point
-    f2, split = _refine.attach_isolated(pts, faces, _refine.reach(pts, np.full(n, pd.radius)))
+    f2, split = _repair.attach_isolated(pts, faces, _refine.reach(pts, np.full(n, pd.radius)))
     assert split == 3
     assert np.setdiff1d(np.arange(n), f2.ravel()).tolist() == [n - 1]
     assert topology(f2, n) == topology(faces, n)
@@ -370,3 +370,39 @@ def test_attach_isolated_splits_a_delaunay_face():
         rad = np.linalg.norm(x - q[0])
         others = np.setdiff1d(np.arange(n), t)
         assert np.linalg.norm(pts[others] - x, axis=1).min() >= rad * (1 - 1e-9)
+
+
+def test_repair_edges_makes_the_mesh_manifold():
+    """A non-manifold edge of the plain mesh (the boundary of the inside Delaunay
+    tetrahedra touching along an edge) is made manifold by moving tetrahedra across: every
+    edge then has two triangles, the winding is consistent, and only faces near the edge
+    change. Control: the plain mesh has the non-manifold edge."""
+    from isojax.delaunay import _Cells
+
+    vol = random_field(32, seed=3)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.03)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    pts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    n = len(pts)
+
+    def multiplicity(f):
+        e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        code, mult = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+        return code, mult
+
+    code, mult = multiplicity(faces)
+    assert np.any(mult > 2) and not mesh.is_watertight  # control
+    bad = code[mult > 2]
+    reach = _refine.reach(pts, np.full(n, pd.radius))
+    f2, moved = _repair.repair_edges(pts, faces, _Cells(surf), 1.0, reach)
+    assert moved >= 1
+    _, mult2 = multiplicity(f2)
+    assert np.all(mult2 == 2)
+    m = trimesh.Trimesh(pts, f2, process=False)
+    assert m.is_watertight and m.is_winding_consistent
+    old = {tuple(sorted(f)) for f in faces.tolist()}
+    new = {tuple(sorted(f)) for f in f2.tolist()}
+    changed = np.array(sorted(old ^ new))
+    ends = pts[np.concatenate([bad // n, bad % n])]
+    assert cKDTree(ends).query(pts[changed.ravel()])[0].max() < 6 * pd.radius
