@@ -93,7 +93,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from ._rdt import _cell_row, _cubic, _dda_axis, _dda_start, _knots, _poly
+from ._rdt import _cell_row, _crossing, _cubic, _dda_axis, _dda_start, _knots, _poly
 
 KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "topology")
 _FAR_ON_WRONG = 2.0  # on a wrong component: probes farther than this times their sample distance
@@ -434,6 +434,8 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
     """
     faces, xs = fc.faces, fc.crossings
     n = pts.shape[0]
+    # a repaired face's "crossing" is its circumcentre, off the surface: never inserted
+    on = np.ones(faces.shape[0], bool) if fc.repaired is None else ~fc.repaired
     cand_x, cand_d, cand_k = [], [], []
     counts = dict.fromkeys(KINDS, 0)
     nf = faces.shape[0]
@@ -461,7 +463,7 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
             tw = np.unique(np.sort(np.stack([twice // n, twice % n], 1), axis=1), axis=0)
             bad[np.searchsorted(code, tw[:, 0] * n + tw[:, 1])] = True
         face_of = np.repeat(np.arange(nf), 3)
-        hit = bad[inv]
+        hit = bad[inv] & on[face_of]
         if hit.any():
             # per bad edge, its incident facet with the largest surface Delaunay ball
             best = _largest_ball(inv[hit], face_of[hit], dface)
@@ -478,7 +480,7 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
     if nf and bad_umb.any():
         fv = faces.ravel()
         fi = np.repeat(np.arange(nf), 3)
-        sel = bad_umb[fv] & ~bad_vertex[fv]  # vertices of bad edges have candidates already
+        sel = bad_umb[fv] & ~bad_vertex[fv] & on[fi]  # bad edges' vertices have some
         if sel.any():
             best = _largest_ball(fv[sel], fi[sel], dface)
             cand_x.append(xs[best])
@@ -536,14 +538,48 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
         ).min(axis=0)
         poor = dface > ratio * e
         counts["quality"] = int(poor.sum())
-        cand_x.append(xs[poor])
-        cand_d.append(dface[poor])
-        cand_k.append(np.full(int(poor.sum()), 6))
+        cand_x.append(xs[poor & on])
+        cand_d.append(dface[poor & on])
+        # a poor repaired face: its circumcentre moved onto the surface along its normal
+        px, pd_ = _onto_surface(pts, faces[poor & ~on], xs[poor & ~on], cells)
+        cand_x.append(px)
+        cand_d.append(pd_)
+        cand_k.append(np.full(int((poor & on).sum()) + pd_.size, 6))
     if cand_x:
         cx, cd, ck = np.concatenate(cand_x), np.concatenate(cand_d), np.concatenate(cand_k)
     else:
         cx, cd, ck = np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64)
     return counts, cx, cd, ck
+
+
+def _onto_surface(pts, faces, centres, cells):
+    """The surface point nearest each centre along its face's normal (exact, within one
+    circumradius either way), and the circumradius; faces with none are left out."""
+    xs, ds = [], []
+    hit = np.empty(6)
+    step = 0.05 * cells.h
+    for f, c in zip(faces, centres, strict=True):
+        q = pts[f]
+        nrm = np.cross(q[1] - q[0], q[2] - q[0])
+        # and the field's gradient at the centroid (the face may stand across the surface)
+        m = q.mean(axis=0)
+        grad = np.array(
+            [np.diff(cells.value(np.stack([m - e, m + e]))[0])[0] for e in np.diag(step)]
+        )
+        rad = float(np.linalg.norm(c - q[0]))
+        best, bd = None, np.inf
+        for u in (nrm, np.nan_to_num(grad)):
+            u = u / max(float(np.linalg.norm(u)), 1e-300)
+            for sgn in (1.0, -1.0):
+                if _crossing(c, c + sgn * rad * u, cells.keys, cells.vals, cells.org0, cells.h,
+                             cells.dims, hit):  # fmt: skip
+                    d = float(np.linalg.norm(hit[:3] - c))
+                    if d < bd:
+                        best, bd = hit[:3].copy(), d
+        if best is not None:
+            xs.append(best)
+            ds.append(rad)
+    return np.array(xs).reshape(-1, 3), np.array(ds)
 
 
 def select(pts, cx, cd, tol: float, banned=None, smallest: float = 0.0) -> np.ndarray:

@@ -294,7 +294,8 @@ class Facets(NamedTuple):
     ``faces`` (crossed an odd number of times: the mesh), their first ``crossings`` and
     the ``segments`` of their Voronoi edges within reach; ``even_faces`` and
     ``even_segments``: those crossed a positive even number of times (not in the mesh;
-    refinement counts them as topological-ball violations).
+    refinement uses them to find thin tubes); ``repaired``: which faces a repair made
+    (their "crossing" is their circumcentre, off the surface: never inserted).
     """
 
     faces: np.ndarray
@@ -302,6 +303,7 @@ class Facets(NamedTuple):
     segments: np.ndarray
     even_faces: np.ndarray
     even_segments: np.ndarray
+    repaired: np.ndarray | None = None  # per face: made by a repair (no surface ball)
 
 
 def _triangulate(pts, rho, uniform, cells, sign) -> Facets:
@@ -439,7 +441,7 @@ def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
     cc = _repair._circumcentres(pts[faces[is_new]])
     xs[is_new] = cc
     segs[is_new] = np.concatenate([cc, cc], axis=1)
-    return fc._replace(faces=faces, crossings=xs, segments=segs)
+    return fc._replace(faces=faces, crossings=xs, segments=segs, repaired=is_new)
 
 
 def _topology(faces: np.ndarray, n: int, pts: np.ndarray, near_box) -> dict:
