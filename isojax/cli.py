@@ -625,7 +625,7 @@ def _cmd_mesh(args) -> int:
         left = {k: v for k, v in md["violations_left"].items() if v}
         print(
             f"refinement: {md['inserted']} points inserted in {md['rounds']} rounds; "
-            + ("certified (no violation of the topological ball property left)"
+            + ("certified (a closed manifold with marching cubes' topology, every sample used)"
                if md["certified"] else f"NOT certified, violations left: {left}")
         )  # fmt: skip
     print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
