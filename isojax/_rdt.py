@@ -215,9 +215,14 @@ def _crossing(p0, p1, keys, corners, org0, h, dims, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def crossing_parity(p0, p1, keys, corners, org0, h, dims):
-    """Parity of the number of surface crossings along ``p0 -> p1`` (sign changes of the
-    cubic between its knots, per boundary cell walked; a tangency counts twice)."""
+def count_crossings(p0, p1, pa, keys, corners, org0, h, dims, far, locate):
+    """Number of crossings of the surface along ``p0 -> p1`` (a tangency counts twice).
+
+    The same voxel walk as :func:`_crossing`; in each boundary cell the field is a cubic,
+    monotone between its critical points, so its roots are the sign changes between
+    consecutive knots. With ``locate``, each root is found by bisection and ``far[:3]``
+    is the crossing farthest from ``pa``, ``far[3]`` that distance (-1 without one).
+    """
     g0 = np.empty(3)
     d = np.empty(3)
     cell = np.empty(3, np.int64)
@@ -225,37 +230,66 @@ def crossing_parity(p0, p1, keys, corners, org0, h, dims):
     tmax = np.empty(3)
     tdel = np.empty(3)
     knots = np.empty(4)
+    far[3] = -1.0
     _dda_start(p0, p1, org0, h, g0, d, cell, step, tmax, tdel)
-    odd = False
+    count = 0
     s = 0.0
     for _ in range(1 << 20):
         k = _dda_axis(tmax)
         s1 = min(tmax[k], 1.0)
         if s1 > s:
-            row = _cell_row(keys, dims, cell[0], cell[1], cell[2])
+            i, j, l = cell[0], cell[1], cell[2]
+            row = _cell_row(keys, dims, i, j, l)
             if row >= 0:
+                f = corners[row]
                 ds = s1 - s
                 q0, q1, q2, q3 = _cubic(
-                    corners[row],
-                    g0[0] + s * d[0] - cell[0],
-                    g0[1] + s * d[1] - cell[1],
-                    g0[2] + s * d[2] - cell[2],
+                    f,
+                    g0[0] + s * d[0] - i,
+                    g0[1] + s * d[1] - j,
+                    g0[2] + s * d[2] - l,
                     d[0] * ds,
                     d[1] * ds,
                     d[2] * ds,
                 )
                 m = _knots(q0, q1, q2, q3, knots)
-                neg = _poly(q0, q1, q2, q3, knots[0]) < 0.0
+                lo = knots[0]
+                flo = _poly(q0, q1, q2, q3, lo)
                 for kk in range(1, m):
-                    nxt = _poly(q0, q1, q2, q3, knots[kk]) < 0.0
-                    odd ^= nxt != neg
-                    neg = nxt
+                    hi = knots[kk]
+                    fhi = _poly(q0, q1, q2, q3, hi)
+                    if (flo < 0.0) != (fhi < 0.0):
+                        count += 1
+                        if not locate:
+                            lo, flo = hi, fhi
+                            continue
+                        a_, b_, fa = lo, hi, flo
+                        for _it in range(60):
+                            mid = 0.5 * (a_ + b_)
+                            fm = _poly(q0, q1, q2, q3, mid)
+                            if mid == a_ or mid == b_:
+                                break
+                            if (fm < 0.0) == (fa < 0.0):
+                                a_, fa = mid, fm
+                            else:
+                                b_ = mid
+                        t = s + 0.5 * (a_ + b_) * ds
+                        dist = 0.0
+                        for mm in range(3):
+                            x = p0[mm] + t * (p1[mm] - p0[mm])
+                            dist += (x - pa[mm]) ** 2
+                        dist = np.sqrt(dist)
+                        if dist > far[3]:
+                            far[3] = dist
+                            for mm in range(3):
+                                far[mm] = p0[mm] + t * (p1[mm] - p0[mm])
+                    lo, flo = hi, fhi
             s = s1
         if s1 >= 1.0:
             break
         cell[k] += step[k]
         tmax[k] += tdel[k]
-    return odd
+    return count
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -298,6 +332,7 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
         seg0 = np.empty(3)
         seg1 = np.empty(3)
         hit = np.empty(6)
+        spare = np.empty(4)
         for jb in range(lo_n, hi_n):
             b = nbr[jb]
             if b <= a:
@@ -383,7 +418,8 @@ def facets(pts, rho, ptr, nbr, keys, corners, org0, h, dims, sign, cap, tol, a0,
                 count[ia] = k + 1
                 if k >= cap:
                     continue
-                odd[ia, k] = crossing_parity(seg0, seg1, keys, corners, org0, h, dims)
+                n_x = count_crossings(seg0, seg1, pa, keys, corners, org0, h, dims, spare, False)
+                odd[ia, k] = n_x % 2 == 1
                 flip = sign * (n0 * hit[3] + n1 * hit[4] + n2 * hit[5]) < 0.0
                 out[ia, k, 0] = a
                 out[ia, k, 1] = c if flip else b

@@ -93,7 +93,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from ._rdt import _cell_row, _crossing, _cubic, _dda_axis, _dda_start, _knots, _poly
+from ._rdt import _crossing, count_crossings
 
 KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "topology")
 _FAR_ON_WRONG = 2.0  # on a wrong component: probes farther than this times their sample distance
@@ -108,81 +108,6 @@ _MIN_SCALE = 1.0 / 32.0  # no point is inserted with a ball smaller than this ti
 # ----------------------------------------------------------------------------- kernels
 
 
-@numba.njit(cache=True, nogil=True)
-def _all_crossings(p0, p1, pa, keys, corners, org0, h, dims, far):
-    """Number of crossings of the surface along ``p0 -> p1``; the farthest from ``pa`` in ``far``.
-
-    The same voxel walk as :func:`isojax._rdt._crossing`; in each boundary cell the field
-    is a cubic, monotone between its critical points, so its roots are the sign changes
-    between consecutive knots. ``far[:3]`` is the crossing farthest from ``pa`` and
-    ``far[3]`` that distance (-1 without a crossing).
-    """
-    g0 = np.empty(3)
-    d = np.empty(3)
-    cell = np.empty(3, np.int64)
-    step = np.empty(3, np.int64)
-    tmax = np.empty(3)
-    tdel = np.empty(3)
-    knots = np.empty(4)
-    far[3] = -1.0
-    _dda_start(p0, p1, org0, h, g0, d, cell, step, tmax, tdel)
-    count = 0
-    s = 0.0
-    for _ in range(1 << 20):
-        k = _dda_axis(tmax)
-        s1 = min(tmax[k], 1.0)
-        if s1 > s:
-            i, j, l = cell[0], cell[1], cell[2]
-            row = _cell_row(keys, dims, i, j, l)
-            if row >= 0:
-                f = corners[row]
-                ds = s1 - s
-                q0, q1, q2, q3 = _cubic(
-                    f,
-                    g0[0] + s * d[0] - i,
-                    g0[1] + s * d[1] - j,
-                    g0[2] + s * d[2] - l,
-                    d[0] * ds,
-                    d[1] * ds,
-                    d[2] * ds,
-                )
-                m = _knots(q0, q1, q2, q3, knots)
-                lo = knots[0]
-                flo = _poly(q0, q1, q2, q3, lo)
-                for kk in range(1, m):
-                    hi = knots[kk]
-                    fhi = _poly(q0, q1, q2, q3, hi)
-                    if (flo < 0.0) != (fhi < 0.0):
-                        a_, b_, fa = lo, hi, flo
-                        for _it in range(60):
-                            mid = 0.5 * (a_ + b_)
-                            fm = _poly(q0, q1, q2, q3, mid)
-                            if mid == a_ or mid == b_:
-                                break
-                            if (fm < 0.0) == (fa < 0.0):
-                                a_, fa = mid, fm
-                            else:
-                                b_ = mid
-                        t = s + 0.5 * (a_ + b_) * ds
-                        count += 1
-                        dist = 0.0
-                        for mm in range(3):
-                            x = p0[mm] + t * (p1[mm] - p0[mm])
-                            dist += (x - pa[mm]) ** 2
-                        dist = np.sqrt(dist)
-                        if dist > far[3]:
-                            far[3] = dist
-                            for mm in range(3):
-                                far[mm] = p0[mm] + t * (p1[mm] - p0[mm])
-                    lo, flo = hi, fhi
-            s = s1
-        if s1 >= 1.0:
-            break
-        cell[k] += step[k]
-        tmax[k] += tdel[k]
-    return count
-
-
 @numba.njit(cache=True, nogil=True, parallel=True)
 def voronoi_edge_crossings(faces, segs, pts, keys, corners, org0, h, dims):
     """Per facet: crossings of its dual Voronoi edge, the farthest one and its distance."""
@@ -191,8 +116,8 @@ def voronoi_edge_crossings(faces, segs, pts, keys, corners, org0, h, dims):
     far = np.zeros((nf, 4))
     for f in numba.prange(nf):
         out = np.empty(4)
-        count[f] = _all_crossings(
-            segs[f, :3], segs[f, 3:], pts[faces[f, 0]], keys, corners, org0, h, dims, out
+        count[f] = count_crossings(
+            segs[f, :3], segs[f, 3:], pts[faces[f, 0]], keys, corners, org0, h, dims, out, True
         )
         far[f] = out
     return count, far
@@ -540,7 +465,7 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
         counts["quality"] = int(poor.sum())
         cand_x.append(xs[poor & on])
         cand_d.append(dface[poor & on])
-        # a poor repaired face: its circumcentre moved onto the surface along its normal
+        # a poor repaired face: its circumcentre moved onto the surface
         px, pd_ = _onto_surface(pts, faces[poor & ~on], xs[poor & ~on], cells)
         cand_x.append(px)
         cand_d.append(pd_)
@@ -553,8 +478,9 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
 
 
 def _onto_surface(pts, faces, centres, cells):
-    """The surface point nearest each centre along its face's normal (exact, within one
-    circumradius either way), and the circumradius; faces with none are left out."""
+    """The surface point nearest each centre along its face's normal or the field's
+    gradient at the face's centroid (exact crossings, within one circumradius either
+    way), and the circumradius; faces with none are left out."""
     xs, ds = [], []
     hit = np.empty(6)
     step = 0.05 * cells.h

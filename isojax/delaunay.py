@@ -208,7 +208,8 @@ def restricted_delaunay(
         ``faces``, ``boundary_edges`` (of which ``box_boundary_edges`` lie where
         the surface leaves the volume's box: not defects), ``non_manifold_edges``,
         ``isolated_vertices``, ``euler`` (V - E + F over used vertices),
-        ``crossings`` ((F, 3) where each face's Voronoi edge meets the surface),
+        ``crossings`` ((F, 3) where each face's Voronoi edge first meets the surface; for
+        a face made by a repair, its circumcentre),
         ``radius`` (normalised) and ``seconds``. With ``refine``: ``inserted`` (points
         appended after ``pd.points``), ``violations`` (per kind, in the plain mesh),
         ``violations_left`` (in the returned mesh, the round with the fewest),

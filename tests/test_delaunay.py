@@ -8,6 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import Delaunay
+from test_refine import random_field
 
 import isojax
 from isojax import _rdt
@@ -299,19 +300,6 @@ def test_deterministic(key):
 # ------------------------------------------------------------------ closed by construction
 
 
-def _random_field(n, seed, sigma):
-    """A smooth random field, windowed to +1 at the border (every surface closes)."""
-    import scipy.ndimage as ndi
-
-    rng = np.random.default_rng(seed)
-    f = ndi.gaussian_filter(rng.normal(size=(n, n, n)), sigma)
-    f /= f.std()
-    x = np.linspace(-1, 1, n)
-    d = np.max(np.abs(np.stack(np.meshgrid(x, x, x, indexing="ij"))), axis=0)
-    w = np.clip((0.9 - d) / 0.2, 0, 1)
-    return isojax.Volume((w * f + (1 - w)).astype(np.float32), spacing=1.0 / (n - 1))
-
-
 def _inside_tetrahedra_boundary(pts, vol):
     """Oracle: qhull's Delaunay tetrahedra labelled by the field's sign at their
     circumcentres (outside the box and beyond the hull: outside); the facets between an
@@ -341,7 +329,7 @@ def test_mesh_is_the_boundary_of_the_inside_delaunay_tetrahedra(key):
     opposite sides, and every crossing is within reach (maximality). Such a boundary is
     closed and oriented. Negative control: the facets crossed at all (the rule before)
     are not that set, and leave holes or non-manifold edges on this field."""
-    vol = _random_field(48, 0, 2.5)  # the issue's field: holes under the old rule
+    vol = random_field(48, 0, 2.5)  # the issue's field: holes under the old rule
     pd, surf = _mps(key, vol, 0.02)
     mesh = restricted_delaunay(pd, surf)
     ours = {tuple(sorted(f)) for f in mesh.faces.tolist()}
@@ -373,7 +361,7 @@ def test_plain_mesh_is_a_closed_oriented_cycle(seed, sigma, radius):
     """On any smooth random field, the plain mesh has no boundary edge, every edge has an
     even number of triangles and is traversed equally often each way (the boundary of a
     union of tetrahedra), and every angle keeps the theorem's 30 deg."""
-    vol = _random_field(24, seed, sigma)
+    vol = random_field(24, seed, sigma)
     pd, surf = _mps(jax.random.key(seed), vol, radius)
     mesh = restricted_delaunay(pd, surf)
     f = mesh.faces
