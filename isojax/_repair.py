@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .quality import triangle_quality
+
 
 def _circumcentres(t: np.ndarray) -> np.ndarray:
     """Circumcentres of triangles ``t`` (m, 3, 3)."""
@@ -22,17 +24,6 @@ def _circumcentres(t: np.ndarray) -> np.ndarray:
     la, lb = np.sum(a * a, axis=1), np.sum(b * b, axis=1)
     num = la[:, None] * np.cross(b, n) + lb[:, None] * np.cross(n, a)
     return t[:, 0] + num / (2.0 * np.maximum(np.sum(n * n, axis=1), 1e-300))[:, None]
-
-
-def _min_angles(t: np.ndarray) -> np.ndarray:
-    """Smallest angle (degrees) of triangles ``t`` (m, 3, 3)."""
-    out = np.full(t.shape[0], 180.0)
-    for i in range(3):
-        u, v = t[:, (i + 1) % 3] - t[:, i], t[:, (i + 2) % 3] - t[:, i]
-        nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
-        c = np.sum(u * v, axis=1) / np.maximum(nu * nv, 1e-300)
-        out = np.minimum(out, np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-    return out
 
 
 def attach_isolated(pts, faces, reach):
@@ -76,7 +67,8 @@ def attach_isolated(pts, faces, reach):
             x = q[:, 0] + np.linalg.solve(m, 0.5 * np.sum(m * m, axis=2)[..., None])[..., 0]
             tri = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1)  # (k, 3, 2)
             t3 = np.concatenate([pts[tri], np.broadcast_to(pts[p], (cand.size, 3, 1, 3))], axis=2)
-            angle = _min_angles(t3.reshape(-1, 3, 3)).reshape(-1, 3).min(axis=1)
+            tq = triangle_quality(t3.reshape(-1, 3), np.arange(9 * cand.size).reshape(-1, 3))
+            angle = tq["min_angle"].reshape(-1, 3).min(axis=1)
             angle[flat] = -1.0
             for i in np.argsort(-angle):
                 if angle[i] < 0.0:
