@@ -27,9 +27,12 @@ __all__ = [
     "split",
     "trilinear",
     "box_darts",
+    "LANES",
+    "SMALL_LANES",
 ]
 
 LANES = 1 << 15  # proposals per kernel launch (one compiled shape)
+SMALL_LANES = 1 << 12  # the batch of a small gap-filling request (a second shape)
 
 
 @dataclasses.dataclass
@@ -135,12 +138,18 @@ def box_darts(fr: Fragments, bounds, weights: str, seeds, start: int, total: flo
     """About ``total`` face proposals spread over the equal-size fragments ``fr``.
 
     ``bounds`` (3,) are the per-chart bounds, :func:`isojax._pipeline.box_bounds` of
-    the fragments' size for an exact proposal. Returns the accepted points (k, 3)
-    float32 in their fragment's local frame, their fragment indices (k,), the code
-    counts (3,) and the number of lanes used (a multiple of :data:`LANES`).
+    the fragments' size for an exact proposal. The proposals are numbered from
+    ``start`` rounded up to a multiple of the batch (skipped numbers are never
+    used, so no stream is reused); a request of at most :data:`SMALL_LANES` lanes
+    runs in one small batch, so that the last iterations, with few fragments, do
+    not pay for a full one. Returns the code counts (3,), the accepted points
+    (k, 3) float32 in their fragment's local frame, their fragment indices (k,)
+    and the next unused proposal number.
     """
     rows = pipe.BoxRows.of(fr.vals, fr.size, bounds)
-    lanes = max(1, -(-int(total * rows.slots / fr.n) // LANES)) * LANES
-    prop = pipe.Proposals(rows, seeds, LANES, weights)
+    batch = SMALL_LANES if total <= SMALL_LANES else LANES
+    start = -(-start // batch) * batch
+    lanes = max(1, -(-int(total) // batch)) * batch
+    prop = pipe.Proposals(rows, seeds, batch, weights)
     pts, _, frag, counts = pipe.collect(prop, start, lanes)
-    return counts, pts, frag, lanes
+    return counts, pts, frag, start + lanes

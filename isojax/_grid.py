@@ -40,6 +40,7 @@ _MUL = np.uint64(FIB64)
 _EMPTY = -1
 _OFF = 1 << 19  # cell index offset: 20 bits per axis, the radius class above them
 MAX_LAM = 128.0  # at most 7 radius classes: 3 key bits
+_PREFILTER = 4096  # darts from which add() first drops, in parallel, those existing samples reject
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -135,6 +136,23 @@ def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, e
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
+def _free(cand, crad, keys, head, nxt, pts, rad, o, inv, upper, eps):
+    """Darts that conflict with no sample yet (the test of :func:`_throw`), on all
+    cores. A dart that conflicts with one is rejected wherever it comes in the
+    order, so only the others need the sequential loop."""
+    out = np.ones(cand.shape[0], np.bool_)
+    for d in numba.prange(cand.shape[0]):
+        x, y, z, rp = cand[d, 0], cand[d, 1], cand[d, 2], crad[d]
+        for k in range(upper.shape[0]):
+            reach = max(rp, upper[k]) * (1 + eps)
+            if _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                    x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
+                out[d] = False
+                break
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _covered_radii(org, size, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
     box corner is within ``max(r_q, rlo)`` (``rlo`` the box's smallest radius)."""
@@ -213,19 +231,49 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
     return vals[idx], org[idx], size[idx], nb[idx]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _split(vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps):
     """Children of every fragment that meet the surface (exact corner test) and no
     disk covers; as :func:`isojax._gapfill.split`, child by child. The covering
-    samples are looked for among the parent's listed ones (see :func:`_covered`)."""
-    lim = r * r * (1 - eps)  # the uniform covering bound (GridPacking.cover)
+    samples are looked for among the parent's listed ones (see :func:`_covered`).
+    Chunks of fragments run on all cores, each writing its children from row
+    ``8 * (its first fragment)``; the rows are then packed in fragment order."""
     f = vals.shape[0]
     out_v = np.empty((8 * f, 8))
     out_o = np.empty((8 * f, 3))
     out_s = np.empty((8 * f, 3))
+    nchunk = min(f, 64)
+    bounds = np.linspace(0, f, nchunk + 1).astype(np.int64)
+    got = np.zeros(nchunk, np.int64)
+    for t in numba.prange(nchunk):
+        got[t] = _split_range(
+            bounds[t], bounds[t + 1], vals, org, size, nb, keys, head, nxt, pts, rad,
+            o, inv, r, eps, out_v, out_o, out_s,
+        )  # fmt: skip
+    total = got.sum()
+    res_v = np.empty((total, 8))
+    res_o = np.empty((total, 3))
+    res_s = np.empty((total, 3))
+    at = np.zeros(nchunk + 1, np.int64)
+    at[1:] = np.cumsum(got)
+    for t in numba.prange(nchunk):
+        src, dst = 8 * bounds[t], at[t]
+        for m in range(got[t]):
+            res_v[dst + m] = out_v[src + m]
+            res_o[dst + m] = out_o[src + m]
+            res_s[dst + m] = out_s[src + m]
+    return res_v, res_o, res_s
+
+
+@numba.njit(cache=True, nogil=True)
+def _split_range(i0, i1, vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps,
+                 out_v, out_o, out_s):  # fmt: skip
+    """:func:`_split` of fragments ``i0 .. i1 - 1``, children from row ``8 i0``; returns
+    their number."""
+    lim = r * r * (1 - eps)  # the uniform covering bound (GridPacking.cover)
     g = np.empty((3, 3, 3))
-    m = 0
-    for i in range(f):
+    m = 8 * i0
+    for i in range(i0, i1):
         for c in range(8):
             g[2 * (c >> 2), 2 * ((c >> 1) & 1), 2 * (c & 1)] = vals[i, c]
         for y in (0, 2):
@@ -272,7 +320,7 @@ def _split(vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps):
             out_o[m, 0], out_o[m, 1], out_o[m, 2] = o0, o1, o2
             out_s[m, 0], out_s[m, 1], out_s[m, 2] = h0, h1, h2
             m += 1
-    return out_v[:m], out_o[:m], out_s[:m]
+    return m - 8 * i0
 
 
 class GridPacking:
@@ -374,6 +422,11 @@ class GridPacking:
         the number accepted. ``chunk`` is ignored (the loop is sequential)."""
         cand = np.ascontiguousarray(cand, np.float64).reshape(-1, 3)
         crad = np.full(cand.shape[0], self.r) if crad is None else np.asarray(crad, np.float64)
+        if self.n and cand.shape[0] >= _PREFILTER:
+            free = _free(
+                cand, crad, *self._state(), self._rad, self.origin, self.inv, self.upper, self.eps
+            )
+            cand, crad = cand[free], crad[free]
         self._reserve(cand.shape[0])
         before = self.n
         self.n = _throw(

@@ -353,23 +353,46 @@ def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=Tr
     return point, normal, codes, (() if phi is None else phi)
 
 
-@functools.partial(jax.jit, static_argnames=("log2_slots",))
-def box_rows(vals, size, count, slot_bits, coin, thresholds, bounds, *, log2_slots):
+def mul_wide(a, b):
+    """The high and low 32-bit words of the 64-bit product of uint32 arrays ``a * b``
+    (16-bit halves, so that no partial product overflows)."""
+    m16 = jnp.uint32(0xFFFF)
+    a0, a1, b0, b1 = a & m16, a >> 16, b & m16, b >> 16
+    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
+    mid = (p00 >> 16) + (p01 & m16) + (p10 & m16)  # < 3 * 2**16
+    hi = p11 + (p01 >> 16) + (p10 >> 16) + (mid >> 16)
+    return hi, (mid << 16) | (p00 & m16)
+
+
+def lemire_threshold(n: int) -> int:
+    """``2**32 mod n``: :func:`box_rows` drops the lanes whose low product word is
+    below it (Lemire's multiply-and-reject), leaving exactly ``2**32 // n`` words
+    per slot."""
+    return (1 << 32) % int(n)
+
+
+@jax.jit
+def box_rows(vals, size, count, reject_below, slot_bits, coin, thresholds, bounds):
     """Face proposals on a list of equal-size trilinear boxes, without a region table.
 
     Gap-filling fragments all have the same size within one iteration, so a
-    uniform box is exact: the slot is the top ``log2_slots`` bits of a random
-    word and lanes whose slot is ``>= count`` make no proposal (region -1).
+    uniform box is exact. The box is ``floor(word * count / 2**32)`` of a random
+    32-bit word, and lanes whose low product word is below ``reject_below``
+    (:func:`lemire_threshold`) make no proposal (region -1): every box then has
+    exactly ``2**32 // count`` words (D. Lemire, "Fast random integer generation
+    in an interval", 2019), so the choice is exactly uniform, and at most
+    ``count / 2**32`` of the lanes are lost, whatever ``count``.
     The chart axis is ``sum(coin >= thresholds)``; ``thresholds`` are multiples of
     2**-24 (the coin's resolution), so chart ``a`` has an exactly known
     probability ``p_a`` and its row's ``bound`` (``p_a C / A_a`` times the weight
     bound, from the host) makes the accepted density the same for every chart.
-    vals (C, 8) corner values minus the level, size (C, 3) -> the 16 row entries
-    in the box's local frame (origin 0) and the region index (the box, or -1).
+    vals (C, 8) corner values minus the level (C >= count, padded), size (C, 3) ->
+    the 16 row entries in the box's local frame (origin 0) and the region index
+    (the box, or -1).
     """
-    slot = (slot_bits >> jnp.uint32(32 - log2_slots)).astype(jnp.int32)
-    ok = slot < count
-    box = jnp.where(ok, slot, 0)
+    hi, lo = mul_wide(slot_bits, count.astype(jnp.uint32))
+    ok = lo >= reject_below
+    box = hi.astype(jnp.int32)
     v = vals[box]
     h = size[box]
     axis = (coin >= thresholds[0]).astype(jnp.int32) + (coin >= thresholds[1]).astype(jnp.int32)
@@ -391,7 +414,7 @@ def box_rows(vals, size, count, slot_bits, coin, thresholds, bounds, *, log2_slo
         jnp.where(axis == 0, r0, jnp.where(axis == 1, r1, r2))
         for r0, r1, r2 in zip(*rows, strict=True)
     )
-    return cols, jnp.where(ok, slot, -1)
+    return cols, jnp.where(ok, box, -1)
 
 
 @functools.partial(jax.jit, static_argnames=("batch",))

@@ -64,23 +64,24 @@ class BoxRows:
     """Face proposals on equal-size trilinear boxes, without a region table.
 
     Gap-filling fragments of one iteration all have the same size, so a uniform
-    box is exact (:func:`isojax._kernels.box_rows`); the chart is chosen with
-    exactly known probabilities (multiples of 2**-24) and ``bounds`` makes the
-    accepted density the same for every chart (:func:`box_bounds`).
+    box (exactly uniform: :func:`isojax._kernels.box_rows`) is exact; the chart is
+    chosen with exactly known probabilities (multiples of 2**-24) and ``bounds``
+    makes the accepted density the same for every chart (:func:`box_bounds`).
+    The arrays are padded to a power of two (at least 256 boxes), one compiled
+    shape per size class.
     """
 
     vals: jax.Array  # (cap, 8) corner values minus the level, padded
     size: jax.Array  # (cap, 3)
     count: jax.Array  # int32: the real boxes, the rest is padding
+    reject_below: jax.Array  # uint32: 2**32 mod count (kernels.lemire_threshold)
     thresholds: jax.Array  # (2,) chart thresholds
     bounds: jax.Array  # (3,) per-chart bounds
-    log2_slots: int
 
     @classmethod
     def of(cls, vals: np.ndarray, size: np.ndarray, bounds) -> BoxRows:
         n = vals.shape[0]
-        log2 = max(8, math.ceil(math.log2(n)))
-        cap = 1 << log2
+        cap = 1 << max(8, math.ceil(math.log2(n)))
         v = np.zeros((cap, 8), np.float32)
         v[:n] = vals
         s = np.ones((cap, 3), np.float32)
@@ -90,25 +91,21 @@ class BoxRows:
             K.to_device(v),
             K.to_device(s),
             jnp.int32(n),
+            jnp.uint32(K.lemire_threshold(n)),
             K.to_device(q, np.float32),
             K.to_device(bounds, np.float32),
-            log2,
         )
-
-    @property
-    def slots(self) -> int:
-        return 1 << self.log2_slots
 
     def __call__(self, slot, coin):
         return K.box_rows(
             self.vals,
             self.size,
             self.count,
+            self.reject_below,
             slot,
             coin,
             self.thresholds,
             self.bounds,
-            log2_slots=self.log2_slots,
         )
 
 

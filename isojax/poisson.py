@@ -55,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import weakref
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -66,8 +67,8 @@ from . import _frame
 from . import _kernels as K
 from . import _pipeline as pipe
 from ._gapfill import LANES, Fragments, box_darts, split, trilinear
-from ._info import Fractions
 from ._grid import GridPacking
+from ._info import Fractions
 from ._streams import Salt, derive, seeds_from_key
 from ._validate import check_key, check_lam, check_radius, check_surface, ram_bytes
 from .sampling import DEFAULT_REGIONS, TableOptions, table_for
@@ -89,6 +90,7 @@ __all__ = [
 RSA_DENSITY = 0.70
 _INITIAL_DARTS = 2.0  # initial surface darts per expected final point
 _DARTS_PER_FRAGMENT = 2.0  # gap-filling proposals per fragment and iteration
+_TAIL = 2048  # at most this many fragments: split on without darts while they do not multiply
 _MAX_DEPTH = 34  # fragment edge >= voxel * 2**-34: float64 still resolves it 2**18 times
 _BYTES_PER_POINT = 4096  # host memory per expected point (points, trees, fragments)
 _EPS = 1e-9  # relative margin: conflicts at d < r (1 + eps/2); cover tests d <= r (1 - eps)
@@ -411,7 +413,7 @@ def poisson_disk(
     key = check_key(key)
     check_surface(surf)
     opts = TableOptions(weights, regions)
-    sizes = K.to_numpy(surf.size)[K.to_numpy(surf.valid)]
+    sizes = _host_cells(surf).size
     if sizes.size and np.any(sizes != sizes[0]):
         raise ValueError(
             "poisson_disk needs cells of one size (a table from isojax.isosurface of a Volume); "
@@ -446,13 +448,12 @@ class _Run:
             seeds,
             progress,
         )
-        self.cells = np.flatnonzero(K.to_numpy(surf.valid))
+        self.host = _host_cells(surf)
+        self.cells = self.host.index
         self.lam = lam if field is not None else 1.0
-        self.org = K.to_numpy(surf.origin).astype(np.float64)
-        self.size = K.to_numpy(surf.size).astype(np.float64)
         fixed = np.zeros((0, 3)) if fixed is None or field is not None else fixed
         fixed = np.asarray(fixed, np.float64).reshape(-1, 3)
-        self.pack = _packing(self.r_w, self.lam, self.org[self.cells], self.size[self.cells], fixed)
+        self.pack = _packing(self.r_w, self.lam, self.host, fixed)
         if fixed.shape[0]:
             self.pack.points = fixed
             self.pack.radii = np.full(fixed.shape[0], self.r_w)
@@ -473,8 +474,7 @@ class _Run:
         """Radii of darts in rows ``rows`` of the valid cells (world points)."""
         if self.field is None:
             return np.full(pts.shape[0], self.r_w)
-        c = self.cells[rows]
-        t = (pts - self.org[c]) / self.size[c]
+        t = (pts - self.host.org[rows]) / self.host.size[rows]
         return np.clip(trilinear(self.field[rows], t), self.r_w, self.lam * self.r_w)
 
     def fragment_radii(self, local: np.ndarray, frag: np.ndarray, fr: Fragments) -> np.ndarray:
@@ -485,10 +485,48 @@ class _Run:
         return np.clip(trilinear(fr.rad[frag], t), self.r_w, self.lam * self.r_w)
 
 
-def _packing(r_w, lam, org, size, fixed):
+class _HostCells(NamedTuple):
+    """The valid cells of a surface on the host, float64 (cached per surface: read only)."""
+
+    index: np.ndarray  # (m,) their indices in the surface's table
+    org: np.ndarray  # (m, 3) world
+    size: np.ndarray  # (m, 3)
+    vals: np.ndarray  # (m, 8) corner values minus the level
+    lo: np.ndarray | None  # (3,) the box of the cells (None without cells)
+    hi: np.ndarray | None
+    regions: dict  # region table -> row of the valid cells of each region
+
+
+_HOST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _host_cells(surf: Isosurface) -> _HostCells:
+    """The surface's valid cells as host arrays, copied from the device once per surface."""
+    got = _HOST.get(surf)
+    if got is None:
+        index = np.flatnonzero(K.to_numpy(surf.valid))
+        org = K.to_numpy(surf.origin)[index].astype(np.float64)
+        size = K.to_numpy(surf.size)[index].astype(np.float64)
+        vals = K.to_numpy(surf.corners)[index].astype(np.float64) - float(surf.level)
+        lo = org.min(axis=0) if index.size else None
+        hi = (org + size).max(axis=0) if index.size else None
+        got = _HOST[surf] = _HostCells(index, org, size, vals, lo, hi, {})
+    return got
+
+
+def _region_rows(host: _HostCells, table) -> np.ndarray:
+    """Row of the valid cells of each region of ``table``."""
+    rows = host.regions.get(id(table))
+    if rows is None or rows[0] is not table:
+        rows = host.regions[id(table)] = (table, np.searchsorted(host.index, table.cell))
+    return rows[1]
+
+
+def _packing(r_w, lam, host: _HostCells, fixed):
     """The background grid, or (a box too large for its keys) radius-class k-d trees."""
-    pts = np.concatenate([org, org + size, fixed]) if org.shape[0] + fixed.shape[0] else None
-    if pts is not None:
+    boxes = [] if host.lo is None else [host.lo[None], host.hi[None]]
+    if boxes or fixed.shape[0]:
+        pts = np.concatenate([*boxes, fixed])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         if GridPacking.fits(r_w, lo, hi, lam):
             return GridPacking(r_w, _EPS, lo, hi, lam)
@@ -504,7 +542,7 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
     """
     t0 = time.perf_counter()
     r_w = r * surf.scale
-    cells = np.flatnonzero(K.to_numpy(surf.valid))
+    cells = _host_cells(surf).index
     field = radius_field(adaptive, surf, r_w, lam, cells)
     run = _Run(surf, r, field, lam, seeds_from_key(derive(key, Salt.POISSON)), progress, fixed)
     table = table_for(surf, opts)
@@ -517,7 +555,7 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
             f"{area / surf.scale**2:.3g} in normalised units), needing about "
             f"{expect * _BYTES_PER_POINT / 2**30:.1f} GiB: choose a larger radius"
         )
-    cell_of_region = np.searchsorted(run.cells, table.cell)  # region -> row of the valid cells
+    cell_of_region = _region_rows(run.host, table)  # region -> row of the valid cells
     _, pts, reg, _ = pilot
     pilot_rad = run.cell_radii(pts.astype(np.float64), cell_of_region[reg])
     if field is not None and pilot_rad.size:
@@ -595,12 +633,10 @@ def _gap_fill(run: _Run, weights: str, expect: float):
     Returns the fragments left (none when maximal), the fragment counts per
     iteration (Fig. 8) and the number of iterations.
     """
-    c = run.cells
-    surf = run.surf
-    corners = K.to_numpy(surf.corners)[c].astype(np.float64) - float(surf.level)
-    fr = Fragments(run.org[c], run.size[c], corners, run.field, 0)
+    host = run.host
+    fr = Fragments(host.org, host.size, host.vals, run.field, 0)
     # start at the depth where one disk can cover a fragment
-    diag = float(np.sqrt(np.sum(run.size[c[0]] ** 2))) if c.size else 0.0
+    diag = float(np.sqrt(np.sum(host.size[0] ** 2))) if host.index.size else 0.0
     depth0 = max(0, math.ceil(math.log2(max(diag / run.r_w, 1.0))))
     fr = _prune(run, fr)
     while fr.n and fr.depth < depth0:
@@ -612,11 +648,10 @@ def _gap_fill(run: _Run, weights: str, expect: float):
     while fr.n and fr.depth < _MAX_DEPTH and fr.n <= max_fragments:
         iterations += 1
         bounds = pipe.box_bounds(fr.size[0], weights)
-        counts, pts, frag, lanes = box_darts(
+        counts, pts, frag, run.start = box_darts(
             fr, bounds, weights, run.seeds, run.start, _DARTS_PER_FRAGMENT * fr.n
         )
         run.counts += counts
-        run.start += lanes
         local = pts.astype(np.float64)
         run.add(fr.org[frag] + local, run.fragment_radii(local, frag, fr))
         fr = _prune(run, fr)
@@ -624,6 +659,14 @@ def _gap_fill(run: _Run, weights: str, expect: float):
             history.append(0)
             break
         fr = _split_live(run, fr)
+        # Few fragments left: mostly tiny gaps, each inside a few fragments, so
+        # splitting on (without darts) keeps their number about the same while
+        # they shrink onto the gaps, and spares one dart launch per level.
+        while 0 < fr.n <= _TAIL and fr.depth < _MAX_DEPTH:
+            finer = _split_live(run, _prune(run, fr))
+            if finer.n > 2 * fr.n + 16:
+                break
+            fr = finer
         history.append(fr.n)
     return fr, history, iterations
 

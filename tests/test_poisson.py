@@ -2,9 +2,11 @@
 
 import dataclasses
 import math
+from unittest import mock
 
 import _oracles as O
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -14,6 +16,7 @@ from scipy.spatial import cKDTree
 
 import isojax
 from isojax import _gapfill as GF
+from isojax import _grid as _grid_module
 from isojax import poisson as P
 from isojax import sizing
 from isojax._grid import GridPacking
@@ -223,6 +226,35 @@ def test_refine_matches_trilinear():
             np.testing.assert_allclose(kids[:, ch, k], want, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [1, 3, 27, 1000, 196_613, (1 << 31) - 1])
+def test_box_choice_is_lemires_exact_rule(n):
+    """The box of a gap-filling lane is Lemire's multiply-and-reject choice, computed
+    exactly: box = (word * n) >> 32, and the lane proposes iff the low word of the
+    product is >= 2**32 mod n, which leaves every box exactly 2**32 // n words.
+    Checked against Python's integers on random words and on the words at the edges
+    of every box's range; control: dropping the rejection (the plain multiply-shift,
+    biased by up to one word in 2**32 // n) disagrees on the edge words."""
+    from isojax import _kernels as K
+
+    rng = np.random.default_rng(n)
+    edges = [-(-(s << 32) // n) + d for s in rng.integers(0, n, 64).tolist() for d in (-1, 0, 1)]
+    words = np.concatenate([rng.integers(0, 1 << 32, 4096), [0, 1, (1 << 32) - 1], edges])
+    words = words[(words >= 0) & (words < (1 << 32))].astype(np.uint32)
+    t = K.lemire_threshold(n)
+    _, box = K.box_rows(
+        jnp.zeros((256, 8)), jnp.ones((256, 3)), jnp.int32(n),
+        jnp.uint32(t), jnp.asarray(words), jnp.zeros(words.size), jnp.array([0.3, 0.6]),
+        jnp.ones(3),
+    )  # fmt: skip
+    prod = words.astype(object) * n
+    want = np.array([p >> 32 if (p & 0xFFFFFFFF) >= t else -1 for p in prod])
+    np.testing.assert_array_equal(np.asarray(box), want)
+    assert t == (1 << 32) % n and ((1 << 32) - t) % n == 0  # 2**32 - t words: n equal shares
+    if t:  # control: without the rejection some lane would propose
+        hi, _ = K.mul_wide(jnp.asarray(words), jnp.uint32(n))
+        assert np.any((np.asarray(hi) != want) & (want < 0))
+
+
 @pytest.mark.parametrize("scale", [(1.0, 1.0, 1.0), (1.0, 2.5, 0.4)])
 def test_box_darts_are_uniform(scale):
     """Gap-filling darts (face proposals on equal boxes, no table) are uniform in area.
@@ -281,13 +313,16 @@ def _grid(r, pts=None, lo=(0, 0, 0), hi=(1, 1, 1)):
     existing=st.integers(0, 40),
     lattice=st.booleans(),
     lam=st.sampled_from([1.0, 2.0, 5.0, 8.0]),
+    prefilter=st.booleans(),
 )
-def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam):
+def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam, prefilter):
     """The background grid throws darts exactly as the brute-force sequential loop,
     uniform and under the adaptive rule (radii in [r, lam r], several classes).
 
     ``lattice``: darts on a lattice of spacing r, so that many pairs are at
     distance exactly r (kept: not a conflict) or r (1 +- 1e-12), across cell borders.
+    ``prefilter``: the parallel drop of darts that existing samples reject runs on
+    every batch (it runs from 4096 darts otherwise).
     """
     rng = np.random.default_rng(seed)
     r = 0.08
@@ -302,7 +337,8 @@ def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam):
     rad = np.full(existing + n, r) if rad is None else np.minimum(rad, lam * r)
     ref = sequential_reference(pts, rad)
     g = GridPacking(r, P._EPS, np.zeros(3), np.ones(3), lam)
-    got = g.add(pts[:existing], rad[:existing]) + g.add(pts[existing:], rad[existing:])
+    with mock.patch.object(_grid_module, "_PREFILTER", 1 if prefilter else 1 << 62):
+        got = g.add(pts[:existing], rad[:existing]) + g.add(pts[existing:], rad[existing:])
     assert got == ref.size  # two batches, and a rehash
     np.testing.assert_array_equal(g.points, pts[ref])
     np.testing.assert_array_equal(g.radii, rad[ref])
