@@ -20,7 +20,7 @@ queries of every gap-filling iteration:
 - :meth:`GridPacking.split` splits fragments into the 8 children that meet the
   surface and no listed disk covers, in one loop.
 
-The tests' arithmetic is that of :class:`isojax.poisson._Packing` (the same
+The tests' arithmetic is that of :class:`isojax._kdpack.TreePacking` (the same
 margins, the same order of operations), the k-d tree fallback for boxes too
 large for the grid's keys.
 """
@@ -327,7 +327,7 @@ class GridPacking:
     """Accepted samples of a Poisson-disk set on a grid, uniform or adaptive.
 
     Radii lie in ``[r, lam r]``; they are grouped into classes ``[r 2^c, r 2^(c+1))``
-    as :class:`isojax.poisson._Packing` does, each class on its own grid of cells of
+    as :class:`isojax._kdpack.TreePacking` does, each class on its own grid of cells of
     edge twice its largest radius (one hash table, the class in the key). The
     samples are kept in acceptance order.
     """

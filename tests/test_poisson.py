@@ -20,6 +20,7 @@ from isojax import _grid as _grid_module
 from isojax import poisson as P
 from isojax import sizing
 from isojax._grid import GridPacking
+from isojax._kdpack import TreePacking, greedy
 from isojax._pipeline import box_bounds
 
 P_MIN = 1e-4
@@ -153,7 +154,7 @@ def test_batched_darts_equal_sequential(seed, n, lam, existing):
     pts = rng.random((existing + n, 3)) * np.array([1.0, 1.0, 0.2])
     rad = r * (1.0 + (lam - 1.0) * rng.random(existing + n))
     ref = sequential_reference(pts, rad)
-    pack = P._Packing(r, lam)
+    pack = TreePacking(r, lam, P._EPS)
     pack.add(pts[:existing], rad[:existing])
     pack.add(pts[existing:], rad[existing:])
     np.testing.assert_array_equal(pack.points, pts[ref])
@@ -166,7 +167,7 @@ def test_greedy_is_sequential_on_random_graphs(seed, n, p):
     rng = np.random.default_rng(seed)
     adj = np.triu(rng.random((n, n)) < p, 1)
     lo, hi = np.nonzero(adj)
-    got = P._greedy(n, lo, hi)
+    got = greedy(n, lo, hi)
     want = np.zeros(n, bool)
     for j in range(n):
         want[j] = not np.any(want[:j] & adj[:j, j])
@@ -191,7 +192,7 @@ def test_saturation_density_matches_rsa(sphere_surf):
     # without gap filling) leaves holes: far fewer points, coverage > r
     r_w = r * sphere_surf.scale
     pts, _ = isojax.sample(jax.random.key(99), sphere_surf, int(3 * expect))
-    pack = P._Packing(r_w, 1.0)
+    pack = TreePacking(r_w, 1.0, P._EPS)
     pack.add(pts.astype(np.float64), np.full(pts.shape[0], r_w))
     assert len(pack.points) < 0.97 * expect
     bad = isojax.PoissonDisk(pack.points, pack.radii, r, 1.0, sphere_surf.scale)
@@ -368,7 +369,7 @@ def test_grid_adaptive_covering_equals_brute_force():
     assert 0.05 < brute.mean() < 0.95
     kept = g.prune(fr)
     np.testing.assert_array_equal(kept.org, org[~brute])
-    trees = P._Packing(r, lam)
+    trees = TreePacking(r, lam, P._EPS)
     trees.points, trees.radii = g.points, g.radii
     np.testing.assert_array_equal(trees.covered_all(org, size, fr.rlo()), brute)
     uniform = np.any(np.sum(far**2, axis=2) <= fr.rlo()[:, None] ** 2 * (1 - P._EPS), axis=1)
@@ -453,7 +454,7 @@ def test_covered_boxes_are_covered(grid):
     and the k-d tree fallback with the same rule)."""
     rng = np.random.default_rng(1)
     r = 0.1
-    pack = _grid(r) if grid else P._Packing(r, 1.0)
+    pack = _grid(r) if grid else TreePacking(r, 1.0, P._EPS)
     pack.add(rng.random((400, 3)), np.full(400, r))
     org = rng.random((3000, 3))
     size = rng.random((3000, 3)) * 0.06
