@@ -130,8 +130,11 @@ def split(fr: Fragments, covered=None) -> Fragments:
 def trilinear(corners: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Trilinear interpolation of (n, 8) corner values at local coordinates t (n, 3)."""
     t = np.clip(t, 0.0, 1.0)
-    w = np.where(CORNERS[None] > 0, t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)
-    return np.sum(w * corners, axis=1)
+    f = corners.reshape(-1, 2, 2, 2)  # [n, dz, dy, dx]
+    tx, ty, tz = t[:, 0, None, None], t[:, 1, None], t[:, 2]
+    fx = f[..., 0] + tx * (f[..., 1] - f[..., 0])  # [n, dz, dy]
+    fy = fx[..., 0] + ty * (fx[..., 1] - fx[..., 0])  # [n, dz]
+    return fy[:, 0] + tz * (fy[:, 1] - fy[:, 0])
 
 
 def box_darts(fr: Fragments, bounds, weights: str, seeds, start: int, total: float):

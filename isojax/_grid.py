@@ -153,19 +153,24 @@ def _free(cand, crad, keys, head, nxt, pts, rad, o, inv, upper, eps):
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _covered_radii(org, size, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
+def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
-    box corner is within ``max(r_q, rlo)`` (``rlo`` the box's smallest radius)."""
+    box corner is within ``max(r_q, rlo)``, ``rlo`` the box's smallest radius (the
+    least of its corners' ``frad`` (F, 8), or ``r`` where ``frad`` is empty)."""
     f = org.shape[0]
     out = np.zeros(f, np.bool_)
     for i in numba.prange(f):
+        rlo = r
+        if frad.shape[0]:
+            rlo = frad[i, 0]
+            for c in range(1, 8):
+                rlo = min(rlo, frad[i, c])
         h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
         cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
         hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
-        for k in range(upper.shape[0]):
-            reach = max(upper[k], rlo[i])
+        for k in range(upper.shape[0] - 1, -1, -1):  # large disks cover most
             if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                    cx, cy, cz, hx, hy, hz, reach, rlo[i], 1 - eps, False):  # fmt: skip
+                    cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False):  # fmt: skip
                 out[i] = True
                 break
     return out
@@ -232,14 +237,21 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _split(vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps):
+def _split(vals, frad, org, size, nb, keys, head, nxt, pts, rad, o, inv, upper, r, eps):
     """Children of every fragment that meet the surface (exact corner test) and no
-    disk covers; as :func:`isojax._gapfill.split`, child by child. The covering
-    samples are looked for among the parent's listed ones (see :func:`_covered`).
+    disk covers; as :func:`isojax._gapfill.split`, child by child.
+
+    Uniform radii (``frad`` empty): the covering samples are looked for among the
+    parent's listed ones (see :func:`_covered`). Adaptive (``frad`` (F, 8) the
+    radius field at the corners, interpolated for the children like the values):
+    every sample within reach, per radius class, as :func:`_covered_radii`.
     Chunks of fragments run on all cores, each writing its children from row
-    ``8 * (its first fragment)``; the rows are then packed in fragment order."""
+    ``8 * (its first fragment)``; the rows are then packed in fragment order.
+    """
     f = vals.shape[0]
+    adaptive = frad.shape[0] > 0
     out_v = np.empty((8 * f, 8))
+    out_r = np.empty((8 * f if adaptive else 0, 8))
     out_o = np.empty((8 * f, 3))
     out_s = np.empty((8 * f, 3))
     nchunk = min(f, 64)
@@ -247,11 +259,12 @@ def _split(vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps):
     got = np.zeros(nchunk, np.int64)
     for t in numba.prange(nchunk):
         got[t] = _split_range(
-            bounds[t], bounds[t + 1], vals, org, size, nb, keys, head, nxt, pts, rad,
-            o, inv, r, eps, out_v, out_o, out_s,
+            bounds[t], bounds[t + 1], vals, frad, org, size, nb, keys, head, nxt, pts, rad,
+            o, inv, upper, r, eps, out_v, out_r, out_o, out_s,
         )  # fmt: skip
     total = got.sum()
     res_v = np.empty((total, 8))
+    res_r = np.empty((total if adaptive else 0, 8))
     res_o = np.empty((total, 3))
     res_s = np.empty((total, 3))
     at = np.zeros(nchunk + 1, np.int64)
@@ -262,29 +275,41 @@ def _split(vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps):
             res_v[dst + m] = out_v[src + m]
             res_o[dst + m] = out_o[src + m]
             res_s[dst + m] = out_s[src + m]
-    return res_v, res_o, res_s
+            if adaptive:
+                res_r[dst + m] = out_r[src + m]
+    return res_v, res_r, res_o, res_s
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _fill27(row, g):
+    """The 27-grid of a box's 8 corner values (as :func:`isojax._gapfill.grid27`)."""
+    for c in range(8):
+        g[2 * (c >> 2), 2 * ((c >> 1) & 1), 2 * (c & 1)] = row[c]
+    for y in (0, 2):
+        for x in (0, 2):
+            g[1, y, x] = 0.5 * (g[0, y, x] + g[2, y, x])
+    for z in range(3):
+        for x in (0, 2):
+            g[z, 1, x] = 0.5 * (g[z, 0, x] + g[z, 2, x])
+    for z in range(3):
+        for y in range(3):
+            g[z, y, 1] = 0.5 * (g[z, y, 0] + g[z, y, 2])
 
 
 @numba.njit(cache=True, nogil=True)
-def _split_range(i0, i1, vals, org, size, nb, keys, head, nxt, pts, rad, o, inv, r, eps,
-                 out_v, out_o, out_s):  # fmt: skip
+def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o, inv, upper,
+                 r, eps, out_v, out_r, out_o, out_s):  # fmt: skip
     """:func:`_split` of fragments ``i0 .. i1 - 1``, children from row ``8 i0``; returns
     their number."""
     lim = r * r * (1 - eps)  # the uniform covering bound (GridPacking.cover)
+    adaptive = frad.shape[0] > 0
     g = np.empty((3, 3, 3))
+    gr = np.empty((3, 3, 3))
     m = 8 * i0
     for i in range(i0, i1):
-        for c in range(8):
-            g[2 * (c >> 2), 2 * ((c >> 1) & 1), 2 * (c & 1)] = vals[i, c]
-        for y in (0, 2):
-            for x in (0, 2):
-                g[1, y, x] = 0.5 * (g[0, y, x] + g[2, y, x])
-        for z in range(3):
-            for x in (0, 2):
-                g[z, 1, x] = 0.5 * (g[z, 0, x] + g[z, 2, x])
-        for z in range(3):
-            for y in range(3):
-                g[z, y, 1] = 0.5 * (g[z, y, 0] + g[z, y, 2])
+        _fill27(vals[i], g)
+        if adaptive:
+            _fill27(frad[i], gr)
         h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
         for ch in range(8):
             ex, ey, ez = ch & 1, (ch >> 1) & 1, ch >> 2
@@ -299,8 +324,17 @@ def _split_range(i0, i1, vals, org, size, nb, keys, head, nxt, pts, rad, o, inv,
             cx, cy, cz = o0 + 0.5 * h0, o1 + 0.5 * h1, o2 + 0.5 * h2
             hx, hy, hz = 0.5 * h0 * (1 + 1e-7), 0.5 * h1 * (1 + 1e-7), 0.5 * h2 * (1 + 1e-7)
             covered = False
-            if nb[i, 0] == -2:
-                covered = _any(keys, head, nxt, pts, rad, o, inv, 0,
+            if adaptive:
+                rlo = np.inf
+                for c in range(8):
+                    rlo = min(rlo, gr[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)])
+                for k in range(upper.shape[0] - 1, -1, -1):  # large disks cover most
+                    if _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                            cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False):  # fmt: skip
+                        covered = True
+                        break
+            elif nb[i, 0] == -2:
+                covered = _any(keys, head, nxt, pts, rad, o, inv[0], 0,
                                cx, cy, cz, hx, hy, hz, math.sqrt(lim), r, 1 - eps, False)  # fmt: skip
             else:
                 for j in range(_K):
@@ -317,6 +351,8 @@ def _split_range(i0, i1, vals, org, size, nb, keys, head, nxt, pts, rad, o, inv,
                 continue
             for c in range(8):
                 out_v[m, c] = g[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)]
+                if adaptive:
+                    out_r[m, c] = gr[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)]
             out_o[m, 0], out_o[m, 1], out_o[m, 2] = o0, o1, o2
             out_s[m, 0], out_s[m, 1], out_s[m, 2] = h0, h1, h2
             m += 1
@@ -442,9 +478,9 @@ class GridPacking:
         """The fragments no sample covers; uniform radii also list, for each, the
         samples that may cover one of its children (for :meth:`split`)."""
         if fr.rad is not None or not self.uniform:
-            rlo = np.full(fr.n, self.r) if fr.rad is None else fr.rlo()
+            frad = np.zeros((0, 8)) if fr.rad is None else fr.rad
             cov = _covered_radii(
-                fr.org, fr.size, rlo, *self._state(), self._rad, self.origin, self.inv,
+                fr.org, fr.size, frad, self.r, *self._state(), self._rad, self.origin, self.inv,
                 self.upper, self.eps,
             )  # fmt: skip
             return fr.take(~cov)
@@ -452,15 +488,18 @@ class GridPacking:
         return Fragments(org, size, vals, None, fr.depth, nb)
 
     def split(self, fr: Fragments) -> Fragments:
-        """The children of pruned fragments (uniform radii) that meet the surface and
-        no disk covers.
+        """The children that meet the surface and no disk covers.
 
-        Only the samples accepted before :meth:`prune` listed them are tried: a
-        child that a later sample covers is kept (conservative, never wrong) and
-        dropped by the next prune.
+        Uniform radii: only the samples :meth:`prune` listed are tried (those
+        accepted before it): a child that a later sample covers is kept
+        (conservative, never wrong) and dropped by the next prune. Adaptive radii:
+        every sample within reach.
         """
-        vals, org, size = _split(
-            fr.vals, fr.org, fr.size, fr.nb, *self._state(), self._rad, self.origin,
-            float(self.inv[0]), self.r, self.eps,
+        adaptive = fr.rad is not None
+        nb = fr.nb if not adaptive else np.zeros((fr.n, 1), np.int64)
+        frad = fr.rad if adaptive else np.zeros((0, 8))
+        vals, rad, org, size = _split(
+            fr.vals, frad, fr.org, fr.size, nb, *self._state(), self._rad, self.origin,
+            self.inv, self.upper, self.r, self.eps,
         )  # fmt: skip
-        return Fragments(org, size, vals, None, fr.depth + 1)
+        return Fragments(org, size, vals, rad if adaptive else None, fr.depth + 1)

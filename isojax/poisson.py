@@ -421,8 +421,8 @@ def _poisson(key, surf, r, adaptive, lam, opts, progress, fixed=None):
         radius=r,
         seconds=time.perf_counter() - t0,
     )
-    full_field = None
-    if field is not None:
+    full_field = field
+    if field is not None and cells.size != surf.num_cells:
         full_field = np.zeros((surf.num_cells, 8))
         full_field[cells] = field
     pack = run.pack
@@ -462,7 +462,7 @@ def _prune(run: _Run, fr: Fragments) -> Fragments:
 
 def _split_live(run: _Run, fr: Fragments) -> Fragments:
     """Children that meet the surface and are not covered."""
-    if isinstance(run.pack, GridPacking) and fr.rad is None:
+    if isinstance(run.pack, GridPacking):
         return run.pack.split(fr)
     return _prune(run, split(fr))
 

@@ -33,9 +33,9 @@ def radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> n
             "adaptive=isojax.curvature_radius(vol, surf, radius, lam), a radius array "
             "(M, 8) or a function of world points (n, 3) -> radii (normalised unit)"
         )
-    org = K.to_numpy(surf.origin)[cells].astype(np.float64)
-    size = K.to_numpy(surf.size)[cells].astype(np.float64)
     if callable(adaptive):
+        org = K.to_numpy(surf.origin)[cells].astype(np.float64)
+        size = K.to_numpy(surf.size)[cells].astype(np.float64)
         pts = (org[:, None, :] + size[:, None, :] * CORNERS[None]).reshape(-1, 3)
         vals = np.asarray(adaptive(_frame.to_world(_frame.of(surf), pts)), dtype=np.float64)
         if vals.shape not in ((pts.shape[0],), (pts.shape[0], 1)):
@@ -51,12 +51,14 @@ def radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> n
                 f"a radius array must have shape (M, 8) = ({surf.num_cells}, 8), one value per "
                 f"corner of each cell of the surface table; got {vals.shape}"
             )
-        vals = vals[cells]
+        if cells.size != vals.shape[0]:  # else every cell is valid: cells == arange(M)
+            vals = vals[cells]
     if not np.all(np.isfinite(vals)):
         raise ValueError("the radius field has NaN or infinite values on the surface's cells")
     if np.any(vals <= 0):
         raise ValueError("the radius field must be positive")
-    return np.clip(vals * surf.scale, r_w, lam * r_w)
+    out = vals * surf.scale
+    return np.clip(out, r_w, lam * r_w, out=out)
 
 
 def _vertex_curvature(vol, surf: Isosurface):

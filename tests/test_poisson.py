@@ -350,8 +350,8 @@ def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam, prefilter)
 
 def test_grid_adaptive_covering_equals_brute_force():
     """The adaptive covering rule (farthest corner within max(r_q, rlo)) on the grid
-    equals the test against every sample, and the k-d tree path's; control: the
-    uniform rule (r_q ignored) drops fewer boxes."""
+    equals the test against every sample, and the k-d tree path's, in the prune and
+    in the split; control: the uniform rule (r_q ignored) drops fewer boxes."""
     rng = np.random.default_rng(5)
     r, lam = 0.02, 8.0
     pts = rng.random((4000, 3))
@@ -374,6 +374,18 @@ def test_grid_adaptive_covering_equals_brute_force():
     np.testing.assert_array_equal(trees.covered_all(org, size, fr.rlo()), brute)
     uniform = np.any(np.sum(far**2, axis=2) <= fr.rlo()[:, None] ** 2 * (1 - P._EPS), axis=1)
     assert uniform.sum() < brute.sum()
+    # the compiled split of adaptive fragments (children's radii interpolated like
+    # their values) equals the numpy split followed by the k-d tree covering test
+    want = GF.split(kept)
+    want = want.take(~trees.covered_all(want.org, want.size, want.rlo()))
+    got = g.split(kept)
+    assert 100 < got.n < GF.split(kept).n
+    for a, b in zip(
+        (want.vals, want.rad, want.org, want.size),
+        (got.vals, got.rad, got.org, got.size),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_kdtree_fallback_is_maximal(sphere_surf, monkeypatch):
