@@ -17,8 +17,8 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     the cache, a later process loads them instead. ``path`` defaults to
     ``~/.cache/isojax/jax``. Sets ``jax_compilation_cache_dir`` and caches every
     kernel, however quick its compile (a fresh process loads about 20 of them):
-    the same options as the ``isojax`` command line. Returns the folder, or None if it cannot be created (an
-    unwritable home only costs compile time).
+    the same options as the ``isojax`` command line. Returns the folder, or None if
+    it cannot be created (an unwritable home only costs compile time).
 
     Call it once, before the first computation, e.g. ``isojax.enable_compilation_cache()``
     at the top of a script or notebook.

@@ -7,10 +7,10 @@ about 3 x 3 x 3 for a covering test. Adaptive radii (in ``[r, lam r]``) are
 grouped into classes ``[r 2^c, r 2^(c+1))``, each on its own grid of cells of
 edge twice its largest radius, so that a query reads a few cells per class.
 Two samples closer than ``r`` conflict, so a cell holds a few samples, and the
-work of a query is bounded whatever the voxel size or the number of samples. (Cells of edge ``r / sqrt(3)``, one
-sample each, would need 5 x 5 x 5 lookups per query; edges from ``r`` to ``3 r``
-were timed and ``2 r`` was fastest.) It replaces the k-d tree builds and
-queries of every gap-filling iteration:
+work of a query is bounded whatever the voxel size or the number of samples.
+(Cells of edge ``r / sqrt(3)``, one sample each, would need 5 x 5 x 5 lookups per
+query; edges from ``r`` to ``3 r`` were timed and ``2 r`` was fastest.) It
+replaces the k-d tree builds and queries of every gap-filling iteration:
 
 - :meth:`GridPacking.add` throws darts *one at a time in proposal order*: it is
   sequential dart throwing itself, not a batch resolver;
@@ -329,13 +329,15 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
                 for c in range(8):
                     rlo = min(rlo, gr[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)])
                 for k in range(upper.shape[0] - 1, -1, -1):  # large disks cover most
+                    reach = max(upper[k], rlo)
                     if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                            cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False):  # fmt: skip
+                            cx, cy, cz, hx, hy, hz, reach, rlo, 1 - eps, False):  # fmt: skip
                         covered = True
                         break
             elif nb[i, 0] == -2:
+                reach = math.sqrt(lim)
                 covered = _any(keys, head, nxt, pts, rad, o, inv[0], 0,
-                               cx, cy, cz, hx, hy, hz, math.sqrt(lim), r, 1 - eps, False)  # fmt: skip
+                               cx, cy, cz, hx, hy, hz, reach, r, 1 - eps, False)  # fmt: skip
             else:
                 for j in range(_K):
                     q = nb[i, j]
