@@ -13,12 +13,14 @@ query; edges from ``r`` to ``3 r`` were timed and ``2 r`` was fastest.) It
 replaces the k-d tree builds and queries of every gap-filling iteration:
 
 - :meth:`GridPacking.add` throws darts *one at a time in proposal order*: it is
-  sequential dart throwing itself, not a batch resolver;
+  sequential dart throwing itself, not a batch resolver (a parallel pass first
+  drops the darts that an existing sample rejects: they are rejected wherever
+  they come in the order);
 - :meth:`GridPacking.prune` drops the fragments that one disk covers, trying
   *every* sample within reach (not a few nearest ones), and lists for each
   fragment left the samples that may cover one of its children;
 - :meth:`GridPacking.split` splits fragments into the 8 children that meet the
-  surface and no listed disk covers, in one loop.
+  surface and no listed disk (adaptive: no disk) covers, on all cores.
 
 The tests' arithmetic is that of :class:`isojax._kdpack.TreePacking` (the same
 margins, the same order of operations), the k-d tree fallback for boxes too

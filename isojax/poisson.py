@@ -44,10 +44,11 @@ can shrink far below float32's resolution of world coordinates.
 
 Host stages: the samples live on a background grid (:mod:`isojax._grid`,
 numba; one grid per radius class under the adaptive rule): darts are thrown one
-by one and covering tests run in compiled loops; uniform radii also split
-fragments in one (adaptive ones use the numpy :func:`split`). A radius too small
-for the grid's 20-bit cell indices falls back to k-d trees per radius class
-(scipy) and the batch resolver above.
+by one, and the covering tests and the split run in compiled loops. Once few
+fragments are left they are split on without darts while their number does not
+grow (tiny gaps, each inside a few fragments), sparing dart launches. A radius too
+small for the grid's 20-bit cell indices falls back to k-d trees per radius class
+(:mod:`isojax._kdpack`, scipy) and the batch resolver above.
 """
 
 from __future__ import annotations
