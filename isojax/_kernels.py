@@ -356,7 +356,7 @@ def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=Tr
 def mul_wide(a, b):
     """The high and low 32-bit words of the 64-bit product of uint32 arrays ``a * b``
     (16-bit halves, so that no partial product overflows)."""
-    m16 = jnp.uint32(0xFFFF)
+    m16 = jnp.uint32((1 << 16) - 1)
     a0, a1, b0, b1 = a & m16, a >> 16, b & m16, b >> 16
     p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
     mid = (p00 >> 16) + (p01 & m16) + (p10 & m16)  # < 3 * 2**16

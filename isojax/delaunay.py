@@ -209,7 +209,8 @@ def restricted_delaunay(
         the surface leaves the volume's box: not defects), ``non_manifold_edges``,
         ``isolated_vertices``, ``euler`` (V - E + F over used vertices),
         ``crossings`` ((F, 3) where each face's Voronoi edge first meets the surface; for
-        a face made by a repair, its circumcentre),
+        a face made by a repair, its circumcentre), ``repaired`` ((F,) bool: made by a
+        repair, so Delaunay but not restricted Delaunay, outside the angle theorem),
         ``radius`` (normalised) and ``seconds``. With ``refine``: ``inserted`` (points
         appended after ``pd.points``), ``violations`` (per kind, in the plain mesh),
         ``violations_left`` (in the returned mesh, the round with the fewest),
@@ -266,6 +267,7 @@ def restricted_delaunay(
     mesh.metadata.update(_topology(faces, pts.shape[0], pts, near_box))
     mesh.metadata.update(
         crossings=xs,
+        repaired=np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired,
         radius=float(pd.radius),
         seconds=time.perf_counter() - t0,
     )

@@ -204,27 +204,29 @@ def build_table(corners, origin, size, level, valid, opts: TableOptions) -> Regi
             weights=opts.weights,
         )
         launched.append((i0, rows, weight))
-    rows_l, weight_l, cell_l = [], [], []
-    for i0, rows, weight in launched:
-        rows = K.to_numpy(rows).reshape(-1, K.ROW)
+    keep_l, weight_l = [], []
+    for _, _, weight in launched:
         weight = K.to_numpy(weight).ravel()
         keep = np.flatnonzero(weight > 0)
-        rows_l.append(rows[keep])
+        keep_l.append(keep)
         weight_l.append(weight[keep].astype(np.float64))
-        cell_l.append((keep // per_cell + i0).astype(np.int64))
-    rows = np.concatenate(rows_l) if rows_l else np.zeros((0, K.ROW), np.float32)
     weight = np.concatenate(weight_l) if weight_l else np.zeros(0)
     if weight.size == 0:
         raise EmptySurfaceError("no proposal region of the isosurface has positive area")
     log2 = max(1, math.ceil(math.log2(weight.size)))
     prob, alias = alias_table(weight, log2)
-    # pad to the slot count: tables of similar size share one compiled kernel
+    # columns padded to the slot count (tables of similar size share one compiled
+    # kernel), filled chunk by chunk: no full-size row array, no full-size transpose
     cols = np.zeros((K.ROW, 1 << log2), np.float32)
-    cols[:, : rows.shape[0]] = rows.T
+    at = 0
+    for (_, rows, _), keep in zip(launched, keep_l, strict=True):
+        cols[:, at : at + keep.size] = K.to_numpy(rows).reshape(-1, K.ROW)[keep].T
+        at += keep.size
+    cell = [keep // per_cell + i0 for (i0, _, _), keep in zip(launched, keep_l, strict=True)]
     return RegionTable(
         cols=tuple(K.to_device(c) for c in cols),
         weight=weight,
-        cell=np.concatenate(cell_l),
+        cell=np.concatenate(cell).astype(np.int64),
         prob=K.to_device(prob, np.float32),
         alias=K.to_device(alias, np.int32),
         log2_slots=log2,
