@@ -17,8 +17,9 @@ replaces the k-d tree builds and queries of every gap-filling iteration:
   drops the darts that an existing sample rejects: they are rejected wherever
   they come in the order);
 - :meth:`GridPacking.prune` drops the fragments that one disk covers, trying
-  *every* sample within reach (not a few nearest ones), and lists for each
-  fragment left the samples that may cover one of its children;
+  *every* sample within reach (not a few nearest ones), or (uniform radii) that
+  two of the nearby disks cover together (:func:`_pair_covers`), and lists for
+  each fragment left the samples that may cover one of its children;
 - :meth:`GridPacking.split` splits fragments into the 8 children that meet the
   surface and no listed disk (adaptive: no disk) covers, on all cores.
 
@@ -179,6 +180,77 @@ def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper,
 
 
 _K = 8  # samples listed per fragment for its children's covering tests
+_PAIRS = True  # uniform covering tests also try pairs of listed disks (_pair_covers)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bisector_gap(ax, ay, az, bx, by, bz, x, y, z):
+    """``|x - a|^2 - |x - b|^2``: linear in ``x``, 0 on the bisector plane."""
+    return (
+        (x - ax) ** 2
+        + (y - ay) ** 2
+        + (z - az) ** 2
+        - ((x - bx) ** 2 + (y - by) ** 2 + (z - bz) ** 2)
+    )
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pair_covers(pts, a, b, cx, cy, cz, hx, hy, hz, lim):
+    """Whether the disks of samples ``a`` and ``b`` (radius ``sqrt(lim)``) together
+    cover the box (centre ``c``, half-edges ``h``): exactly.
+
+    The bisector plane of ``a`` and ``b`` cuts the box into two convex pieces, and
+    the union covers the box iff each piece lies in the disk on its side (there
+    that disk is the nearer one). A convex piece lies in a ball iff its vertices
+    do: the box corners on that side and the points where the plane crosses the
+    box edges (on the plane both disks are equally near).
+    """
+    ax, ay, az = pts[a, 0], pts[a, 1], pts[a, 2]
+    bx, by, bz = pts[b, 0], pts[b, 1], pts[b, 2]
+    side = 0  # bit k: corner k is nearer to a
+    for k in range(8):
+        x = cx + (hx if k & 1 else -hx)
+        y = cy + (hy if k & 2 else -hy)
+        z = cz + (hz if k & 4 else -hz)
+        da = (x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2
+        db = (x - bx) ** 2 + (y - by) ** 2 + (z - bz) ** 2
+        if min(da, db) > lim:
+            return False
+        if da <= db:
+            side |= 1 << k
+    if side == 0 or side == 255:
+        return False  # one disk holds every corner: the single-disk test's case
+    for k1 in range(8):
+        x = cx + (hx if k1 & 1 else -hx)
+        y = cy + (hy if k1 & 2 else -hy)
+        z = cz + (hz if k1 & 4 else -hz)
+        for bit in (1, 2, 4):
+            k2 = k1 | bit
+            if k2 == k1 or ((side >> k1) & 1) == ((side >> k2) & 1):
+                continue
+            # the edge k1 -> k2 meets the bisector at parameter t
+            ex, ey, ez = (
+                (2.0 * hx, 0.0, 0.0)
+                if bit == 1
+                else ((0.0, 2.0 * hy, 0.0) if bit == 2 else (0.0, 0.0, 2.0 * hz))
+            )
+            f1 = _bisector_gap(ax, ay, az, bx, by, bz, x, y, z)
+            f2 = _bisector_gap(ax, ay, az, bx, by, bz, x + ex, y + ey, z + ez)
+            t = f1 / (f1 - f2)
+            px, py, pz = x + t * ex, y + t * ey, z + t * ez
+            if (px - ax) ** 2 + (py - ay) ** 2 + (pz - az) ** 2 > lim:
+                return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pairs_cover(pts, row, n, cx, cy, cz, hx, hy, hz, lim):
+    """Whether two of the samples ``row[:n]`` together cover the box."""
+    for i in range(n):
+        for j in range(i + 1, n):
+            if _pair_covers(pts, row[i], row[j], cx, cy, cz, hx, hy, hz, lim):
+                return True
+    return False
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -214,9 +286,10 @@ def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
                     q = nxt[q]
     if listed > _K:
         row[0] = -2
-    elif listed < _K:
+        return False
+    if listed < _K:
         row[listed] = -1
-    return False
+    return _PAIRS and _pairs_cover(pts, row, listed, cx, cy, cz, hx, hy, hz, lim)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -341,9 +414,11 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
                 covered = _any(keys, head, nxt, pts, rad, o, inv[0], 0,
                                cx, cy, cz, hx, hy, hz, reach, r, 1 - eps, False)  # fmt: skip
             else:
+                listed = _K
                 for j in range(_K):
                     q = nb[i, j]
                     if q < 0:
+                        listed = j
                         break
                     fx = abs(pts[q, 0] - cx) + hx
                     fy = abs(pts[q, 1] - cy) + hy
@@ -351,6 +426,8 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
                     if fx * fx + fy * fy + fz * fz <= lim:
                         covered = True
                         break
+                if not covered and _PAIRS:
+                    covered = _pairs_cover(pts, nb[i], listed, cx, cy, cz, hx, hy, hz, lim)
             if covered:
                 continue
             for c in range(8):

@@ -10,7 +10,8 @@ Random sequential dart throwing until nothing more fits, on the exact surface:
    interpolated corner values). A fragment is dropped when it does not meet the
    surface (exact corner test: a trilinear box holds a root iff its corner values
    straddle the level) or when one disk covers it (its farthest corner is within
-   the disk's radius). The rest get darts, one proposal per pick: the fragments
+   the disk's radius), or, for uniform radii, two disks together (exact:
+   :func:`isojax._grid._pair_covers`). The rest get darts, one proposal per pick: the fragments
    of one iteration all have the same size, so a uniform fragment, a chart
    chosen in proportion to its face area and a uniform point on that face make
    an exact proposal without any region table (:func:`isojax._kernels.box_rows`).

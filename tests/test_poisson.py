@@ -425,13 +425,18 @@ def test_grid_fixed_points_and_box_limits():
 
 @pytest.mark.parametrize("box", [0.004, 0.03, 0.06])
 def test_grid_prune_and_split_equal_brute_force(box):
-    """The grid's covering tests decide as the test against every sample.
+    """The grid's covering tests decide as the test against every sample, plus
+    pairs of disks.
 
     Boxes from far below r to about r (lists overflow at the largest size, and
-    the children then search the grid). The split equals the numpy split with the
-    brute-force covering test. Control: a test against the nearest sample only
-    (the shortcut of the k-d tree code before the grid) keeps boxes that the grid
-    drops.
+    the children then search the grid). Every box one disk covers is dropped;
+    the others are dropped only where two listed disks cover them together
+    (:func:`isojax._grid._pair_covers`), and each such box is checked against
+    every sample at 4096 points of it and its corners. The split equals the numpy
+    split with the brute-force covering test, less children a pair covers
+    (checked the same way). Controls: a test against the nearest sample only (the
+    shortcut of the k-d tree code before the grid) keeps boxes that the grid
+    drops, and the pair test drops boxes that no single disk covers.
     """
     rng = np.random.default_rng(4)
     r = 0.1
@@ -444,20 +449,69 @@ def test_grid_prune_and_split_equal_brute_force(box):
     pruned = g.prune(fr)
     keep = ~brute(org, size)
     assert 0 < keep.sum() < keep.size
-    for a, b in ((pruned.org, org[keep]), (pruned.size, size[keep]), (pruned.vals, vals[keep])):
+    got = np.zeros(4000, bool)  # kept by the grid
+    at = {tuple(o): i for i, o in enumerate(org.tolist())}
+    got[[at[tuple(o)] for o in pruned.org.tolist()]] = True
+    assert not np.any(got & ~keep)  # everything one disk covers is dropped
+    by_pair = keep & ~got
+    _assert_union_covers(g.points, r, org[by_pair], size[by_pair], rng)
+    assert by_pair.any()  # control: pairs drop boxes that no single disk covers
+    for a, b in ((pruned.size, size[got]), (pruned.vals, vals[got])):
         np.testing.assert_array_equal(a, b)
-    want = GF.split(GF.Fragments(org[keep], size[keep], vals[keep], None, 3), brute)
-    got = g.split(pruned)
+    want = GF.split(GF.Fragments(org[got], size[got], vals[got], None, 3), brute)
+    kids = g.split(pruned)
     assert want.n > 100
     if box == 0.06:
         assert np.any(pruned.nb[:, 0] == -2)
-    for a, b in zip((want.vals, want.org, want.size), (got.vals, got.org, got.size), strict=True):
+    at = {tuple(o): i for i, o in enumerate(want.org.tolist())}
+    idx = np.array([at[tuple(o)] for o in kids.org.tolist()], np.int64)
+    assert np.all(np.diff(idx) > 0)  # a subsequence of the reference, in order
+    for a, b in ((kids.vals, want.vals[idx]), (kids.size, want.size[idx])):
         np.testing.assert_array_equal(a, b)
+    gone = np.setdiff1d(np.arange(want.n), idx)
+    _assert_union_covers(g.points, r, want.org[gone], want.size[gone], rng)
     if box == 0.03:  # tiny boxes: the nearest sample decides; large: none covers
         nearest = g.points[cKDTree(g.points).query(org + 0.5 * size, k=1)[1]]
         far = np.abs(nearest - (org + 0.5 * size)) + 0.5 * size * (1 + 1e-7)
         near_covered = np.sum(far * far, axis=1) <= r * r * (1 - P._EPS)
         assert np.sum(~near_covered) > keep.sum()
+
+
+def test_pair_cover_is_exact():
+    """Two disks cover a box iff the two pieces the bisector cuts off lie in their
+    own disks (their vertices do): never a box with a point outside the union
+    (brute force at 4000 points, over 3000 random boxes and pairs); the corners
+    alone are not enough (control: a box whose corners are covered but not its
+    middle), and a box only the two together cover is found."""
+    from isojax._grid import _pair_covers
+
+    rng = np.random.default_rng(11)
+    lim = 1.0 - P._EPS
+    found = 0
+    for _ in range(3000):
+        pts = rng.normal(size=(2, 3)) * 0.7
+        c, h = rng.normal(size=3) * 0.3, rng.uniform(0.05, 0.6, 3)
+        if _pair_covers(pts, 0, 1, *c, *h, lim):
+            found += 1
+            x = c + h * rng.uniform(-1, 1, (4000, 3))
+            d2 = np.minimum(((x - pts[0]) ** 2).sum(1), ((x - pts[1]) ** 2).sum(1))
+            assert d2.max() <= lim
+    assert found > 50
+    h = (1.0, 0.1, 0.1)
+    ends = np.array([[-0.9, 0.0, 0.0], [0.9, 0.0, 0.0]])
+    assert not _pair_covers(ends, 0, 1, 0.0, 0.0, 0.0, *h, 0.3**2)  # gap at x = 0
+    assert _pair_covers(ends / 1.8, 0, 1, 0.0, 0.0, 0.0, *h, 0.8**2)  # disks at +-0.5, r 0.8
+    assert not _pair_covers(ends / 1.8, 0, 1, 0.0, 0.0, 0.0, *h, 0.5**2)  # r 0.5: corners out
+
+
+def _assert_union_covers(pts, r, org, size, rng, m=4096):
+    """Every box (org, size) lies in the union of the disks: its corners and ``m``
+    uniform points of it are each within r of a sample (brute force)."""
+    tree = cKDTree(pts)
+    for o, h in zip(org, size, strict=True):
+        x = np.concatenate([o + h * GF.CORNERS, o + h * rng.random((m, 3))])
+        d, _ = tree.query(x, k=1)
+        assert d.max() <= r, (o, h, d.max())
 
 
 @pytest.mark.parametrize("grid", [True, False], ids=["grid", "kdtree"])
