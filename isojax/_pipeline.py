@@ -63,10 +63,11 @@ class TableRows:
 class BoxRows:
     """Face proposals on equal-size trilinear boxes, without a region table.
 
-    Gap-filling fragments of one iteration all have the same size, so a uniform
-    box (exactly uniform: :func:`isojax._kernels.box_rows`) is exact; the chart is
-    chosen with exactly known probabilities (multiples of 2**-24) and ``bounds``
-    makes the accepted density the same for every chart (:func:`box_bounds`).
+    Gap-filling fragments of one iteration all have the same size, so a box
+    chosen uniformly (exactly: :func:`isojax._kernels.box_rows`) makes an exact
+    proposal; the chart is chosen with exactly known probabilities (multiples of
+    2**-24) and ``bounds`` makes the accepted density the same for every chart
+    (:func:`box_bounds`).
     The arrays are padded to a power of two (at least 256 boxes), one compiled
     shape per size class.
     """

@@ -11,10 +11,11 @@ Random sequential dart throwing until nothing more fits, on the exact surface:
    surface (exact corner test: a trilinear box holds a root iff its corner values
    straddle the level) or when one disk covers it (its farthest corner is within
    the disk's radius), or, for uniform radii, two disks together (exact:
-   :func:`isojax._grid._pair_covers`). The rest get darts, one proposal per pick: the fragments
-   of one iteration all have the same size, so a uniform fragment, a chart
-   chosen in proportion to its face area and a uniform point on that face make
-   an exact proposal without any region table (:func:`isojax._kernels.box_rows`).
+   :func:`isojax._grid._pair_covers`). The rest get darts, one proposal per
+   pick: the fragments of one iteration all have the same size, so a uniform
+   fragment, a chart chosen in proportion to its face area and a uniform point
+   on that face make an exact proposal without any region table
+   (:func:`isojax._kernels.box_rows`).
    Then every fragment is split into 8 and tested again, until none is left, a
    fragment is as small as float64 can still place points in, or the fragments
    would exhaust memory (the rest is reported in ``info.remaining``, never
