@@ -112,24 +112,27 @@ def _any(keys, head, nxt, pts, rad, o, iv, k, x, y, z, hx, hy, hz, reach, rmin, 
     return False
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _conflicts(keys, head, nxt, pts, rad, o, inv, upper, eps, x, y, z, rp):
+    """Whether a dart at ``(x, y, z)`` with radius ``rp`` conflicts with a sample:
+    ``|d - q|^2 < max(r_d, r_q)^2 (1 + eps)``. Class ``c`` holds radii up to
+    ``upper[c]``, so its samples that can conflict lie within ``max(r_d, upper[c])``:
+    only those cells are read."""
+    for k in range(upper.shape[0]):
+        reach = max(rp, upper[k]) * (1 + eps)
+        if _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
+            return True
+    return False
+
+
 @numba.njit(cache=True, nogil=True)
 def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, eps):
-    """Sequential dart throwing: dart ``d`` is kept iff no sample ``q`` (earlier darts
-    included) has ``|d - q|^2 < max(r_d, r_q)^2 (1 + eps)``. Returns the new ``n``.
-
-    Class ``c`` holds radii up to ``upper[c]``, so its samples that can conflict
-    with ``d`` lie within ``max(r_d, upper[c])``: only those cells are read.
-    """
+    """Sequential dart throwing: dart ``d`` is kept iff it conflicts with no sample
+    (earlier darts included; :func:`_conflicts`). Returns the new ``n``."""
     for d in range(cand.shape[0]):
         x, y, z, rp = cand[d, 0], cand[d, 1], cand[d, 2], crad[d]
-        free = True
-        for k in range(upper.shape[0]):
-            reach = max(rp, upper[k]) * (1 + eps)
-            if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                    x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
-                free = False
-                break
-        if free:
+        if not _conflicts(keys, head, nxt, pts, rad, o, inv, upper, eps, x, y, z, rp):
             pts[n, 0], pts[n, 1], pts[n, 2] = x, y, z
             rad[n] = rp
             cls[n] = ccls[d]
@@ -140,18 +143,13 @@ def _throw(cand, crad, ccls, keys, head, nxt, pts, rad, cls, n, o, inv, upper, e
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _free(cand, crad, keys, head, nxt, pts, rad, o, inv, upper, eps):
-    """Darts that conflict with no sample yet (the test of :func:`_throw`), on all
-    cores. A dart that conflicts with one is rejected wherever it comes in the
-    order, so only the others need the sequential loop."""
+    """Darts that conflict with no sample yet (:func:`_conflicts`), on all cores. A
+    dart that conflicts with one is rejected wherever it comes in the order, so
+    only the others need the sequential loop."""
     out = np.ones(cand.shape[0], np.bool_)
     for d in numba.prange(cand.shape[0]):
         x, y, z, rp = cand[d, 0], cand[d, 1], cand[d, 2], crad[d]
-        for k in range(upper.shape[0]):
-            reach = max(rp, upper[k]) * (1 + eps)
-            if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                    x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
-                out[d] = False
-                break
+        out[d] = not _conflicts(keys, head, nxt, pts, rad, o, inv, upper, eps, x, y, z, rp)
     return out
 
 

@@ -68,8 +68,9 @@ class BoxRows:
     proposal; the chart is chosen with exactly known probabilities (multiples of
     2**-24) and ``bounds`` makes the accepted density the same for every chart
     (:func:`box_bounds`).
-    The arrays are padded to a power of two (at least 256 boxes), one compiled
-    shape per size class.
+    The arrays are padded to a power of 4 (at least 256 boxes): the padding
+    costs no lanes (the box is drawn among the real ones), and the few shapes
+    are few compiled kernels to load in a fresh process.
     """
 
     vals: jax.Array  # (cap, 8) corner values minus the level, padded
@@ -82,7 +83,7 @@ class BoxRows:
     @classmethod
     def of(cls, vals: np.ndarray, size: np.ndarray, bounds) -> BoxRows:
         n = vals.shape[0]
-        cap = 1 << max(8, math.ceil(math.log2(n)))
+        cap = 1 << max(8, 2 * math.ceil(math.log2(n) / 2))  # a power of 4: few shapes
         v = np.zeros((cap, 8), np.float32)
         v[:n] = vals
         s = np.ones((cap, 3), np.float32)
