@@ -153,6 +153,18 @@ def _free(cand, crad, keys, head, nxt, pts, rad, o, inv, upper, eps):
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _covered_by_one(keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo):
+    """Whether one sample covers the box (centre ``c``, half-edges ``h``) under the
+    adaptive rule: its farthest corner within ``max(r_q, rlo)``; the classes of
+    large disks, which cover most, are tried first."""
+    for k in range(upper.shape[0] - 1, -1, -1):
+        if _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False):  # fmt: skip
+            return True
+    return False
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
@@ -169,16 +181,13 @@ def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper,
         h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
         cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
         hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
-        for k in range(upper.shape[0] - 1, -1, -1):  # large disks cover most
-            if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                    cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False):  # fmt: skip
-                out[i] = True
-                break
+        out[i] = _covered_by_one(
+            keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo
+        )
     return out
 
 
 _K = 8  # samples listed per fragment for its children's covering tests
-_PAIRS = True  # uniform covering tests also try pairs of listed disks (_pair_covers)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -287,7 +296,7 @@ def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
         return False
     if listed < _K:
         row[listed] = -1
-    return _PAIRS and _pairs_cover(pts, row, listed, cx, cy, cz, hx, hy, hz, lim)
+    return _pairs_cover(pts, row, listed, cx, cy, cz, hx, hy, hz, lim)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -401,12 +410,9 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
                 rlo = np.inf
                 for c in range(8):
                     rlo = min(rlo, gr[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)])
-                for k in range(upper.shape[0] - 1, -1, -1):  # large disks cover most
-                    reach = max(upper[k], rlo)
-                    if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                            cx, cy, cz, hx, hy, hz, reach, rlo, 1 - eps, False):  # fmt: skip
-                        covered = True
-                        break
+                covered = _covered_by_one(
+                    keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo
+                )
             elif nb[i, 0] == -2:
                 reach = math.sqrt(lim)
                 covered = _any(keys, head, nxt, pts, rad, o, inv[0], 0,
@@ -424,7 +430,7 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
                     if fx * fx + fy * fy + fz * fz <= lim:
                         covered = True
                         break
-                if not covered and _PAIRS:
+                if not covered:
                     covered = _pairs_cover(pts, nb[i], listed, cx, cy, cz, hx, hy, hz, lim)
             if covered:
                 continue

@@ -292,7 +292,6 @@ class _Run:
             progress,
         )
         self.host = _host_cells(surf)
-        self.cells = self.host.index
         self.lam = lam if field is not None else 1.0
         fixed = np.zeros((0, 3)) if fixed is None or field is not None else fixed
         fixed = np.asarray(fixed, np.float64).reshape(-1, 3)
@@ -358,11 +357,10 @@ def _host_cells(surf: Isosurface) -> _HostCells:
 
 
 def _region_rows(host: _HostCells, table) -> np.ndarray:
-    """Row of the valid cells of each region of ``table``."""
-    rows = host.regions.get(id(table))
-    if rows is None or rows[0] is not table:
-        rows = host.regions[id(table)] = (table, np.searchsorted(host.index, table.cell))
-    return rows[1]
+    """Row of the valid cells of each region of ``table`` (tables hash by identity)."""
+    if table not in host.regions:
+        host.regions[table] = np.searchsorted(host.index, table.cell)
+    return host.regions[table]
 
 
 def _packing(r_w, lam, host: _HostCells, fixed):
