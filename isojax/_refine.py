@@ -29,8 +29,9 @@ Violations, per kind (the keys of ``mesh.metadata["violations"]``):
     exact edge crossings of the voxels, labelled by the components of the marching-cubes
     mesh (Lewiner's MC33 resolves the trilinear interpolant's ambiguous faces); a probe
     of that component is inserted, and a component with no triangle of its own (a blob
-    with fewer than four samples) gets four far-apart probes at once (what a closed mesh
-    of a small blob needs).
+    with fewer than four samples) gets at once the crossings of six axis rays from its
+    centre (an octahedron: what a closed mesh of a small, possibly thin blob needs; no
+    smallest ball applies to them).
 
 ``topology``
     a component of the surface whose mesh has the wrong topology (a lost handle or
@@ -103,6 +104,9 @@ _REACH_FACTOR = 3.0  # rho = min(r, 3 d_2)
 _MAX_ROUNDS = 40
 _PATIENCE = 12  # rounds without a better mesh before refinement gives up
 _MIN_SCALE = 1.0 / 32.0  # no point is inserted with a ball smaller than this times r
+# candidate kind of a bare blob's points (counted as "component"): a one-off insertion,
+# so exempt from the smallest ball (a blob may be far smaller than r / 32)
+BLOB = len(KINDS) + 1
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -164,20 +168,43 @@ class Probes:
         return self._fine_mesh
 
 
-def _spread_probes(probes, which: np.ndarray, k: int = 4):
-    """Up to ``k`` probes per component in ``which``, by farthest-point order, and the
-    half of their smallest mutual distance (so that :func:`select` keeps them all)."""
+_STAR = np.concatenate([np.eye(3), -np.eye(3)])  # ray directions from a blob's centre
+
+
+def _spread_probes(probes, which: np.ndarray, cells, k: int = 4):
+    """Points spread over each component in ``which`` (a blob with no triangle of its own),
+    and the half of their smallest mutual distance (so that :func:`select` keeps them all).
+
+    The points are the exact crossings of six axis rays from the centroid of the blob's
+    probes that land on the blob: its extremes on both sides of every axis, which a thin
+    blob needs (its four farthest probes lie on the rim, nearly in a plane, and their
+    Delaunay ball holds no surface). Where fewer than ``k`` rays land on it, its
+    farthest probes (farthest-point order) fill up to ``k``.
+    """
     xs, ds = [], []
     order = np.argsort(probes.label, kind="stable")
     bounds = np.searchsorted(probes.label[order], np.arange(probes.components + 1))
+    hit = np.empty(6)
     for c in np.flatnonzero(which):
         p = probes.points[order[bounds[c] : bounds[c + 1]]]
-        take = [0]
-        d = np.linalg.norm(p - p[0], axis=1)
-        for _ in range(min(k, p.shape[0]) - 1):
-            take.append(int(np.argmax(d)))
-            d = np.minimum(d, np.linalg.norm(p - p[take[-1]], axis=1))
-        q = p[np.unique(take)]
+        centre = p.mean(axis=0)
+        length = 2.0 * float(np.ptp(p, axis=0).max()) + float(cells.h.max())
+        star = []
+        for u in _STAR:
+            if _crossing(centre, centre + length * u, cells.keys, cells.vals, cells.org0,
+                         cells.h, cells.dims, hit):  # fmt: skip
+                star.append(hit[:3].copy())
+        star = np.array(star).reshape(-1, 3)
+        if star.shape[0]:
+            star = star[probes.label[probes.tree.query(star)[1]] == c]
+        q = star
+        if q.shape[0] < k:
+            take = [0]
+            d = np.linalg.norm(p - p[0], axis=1)
+            for _ in range(min(k, p.shape[0]) - 1):
+                take.append(int(np.argmax(d)))
+                d = np.minimum(d, np.linalg.norm(p - p[take[-1]], axis=1))
+            q = np.concatenate([q, p[np.unique(take)][: k - q.shape[0]]])
         gap = np.linalg.norm(q[:, None] - q[None], axis=2)
         gap[np.diag_indices(q.shape[0])] = np.inf
         xs.append(q)
@@ -433,16 +460,16 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
             cand_d.append(dist[best])
             cand_k.append(np.full(best.size, kind))
         # a component with no triangle of its own (a blob smaller than r, with fewer
-        # than the four samples a closed mesh needs): four far-apart probes at once
+        # than the four samples a closed mesh needs): its extremes along the axes at once
         bare = np.ones(probes.components, bool)
         if nf:
             fl = own_label[faces]
             bare[fl[(fl[:, 0] == fl[:, 1]) & (fl[:, 1] == fl[:, 2]), 0]] = False
         if bare.any():
-            bx, bd = _spread_probes(probes, bare)
+            bx, bd = _spread_probes(probes, bare, cells)
             cand_x.append(bx)
             cand_d.append(bd)
-            cand_k.append(np.full(bd.size, 4))
+            cand_k.append(np.full(bd.size, BLOB))
     # components meshed with the wrong topology although every local check passes
     if probes is not None and probes.points.shape[0] and nf:
         wrong, tx, td = _topology_check(
@@ -479,26 +506,27 @@ def analyse(pts, fc, cells, near_box, probes, ratio):
 
 def _onto_surface(pts, faces, centres, cells):
     """The surface point nearest each centre along its face's normal or the field's
-    gradient at the face's centroid (exact crossings, within one circumradius either
-    way), and the circumradius; faces with none are left out."""
+    gradient at the face's centroid or at the centre (exact crossings, within two
+    circumradii either way), and the circumradius; faces with none are left out."""
     xs, ds = [], []
     hit = np.empty(6)
     step = 0.05 * cells.h
     for f, c in zip(faces, centres, strict=True):
         q = pts[f]
         nrm = np.cross(q[1] - q[0], q[2] - q[0])
-        # and the field's gradient at the centroid (the face may stand across the surface)
-        m = q.mean(axis=0)
-        grad = np.array(
-            [np.diff(cells.value(np.stack([m - e, m + e]))[0])[0] for e in np.diag(step)]
-        )
+        # and the field's gradient at the centroid and at the centre (the face may stand
+        # across the surface)
+        grads = [
+            np.array([np.diff(cells.value(np.stack([m - e, m + e]))[0])[0] for e in np.diag(step)])
+            for m in (q.mean(axis=0), c)
+        ]
         rad = float(np.linalg.norm(c - q[0]))
         best, bd = None, np.inf
-        for u in (nrm, np.nan_to_num(grad)):
+        for u in (nrm, *map(np.nan_to_num, grads)):
             u = u / max(float(np.linalg.norm(u)), 1e-300)
             for sgn in (1.0, -1.0):
-                if _crossing(c, c + sgn * rad * u, cells.keys, cells.vals, cells.org0, cells.h,
-                             cells.dims, hit):  # fmt: skip
+                if _crossing(c, c + sgn * 2.0 * rad * u, cells.keys, cells.vals, cells.org0,
+                             cells.h, cells.dims, hit):  # fmt: skip
                     d = float(np.linalg.norm(hit[:3] - c))
                     if d < bd:
                         best, bd = hit[:3].copy(), d
@@ -508,13 +536,13 @@ def _onto_surface(pts, faces, centres, cells):
     return np.array(xs).reshape(-1, 3), np.array(ds)
 
 
-def select(pts, cx, cd, tol: float, banned=None, smallest: float = 0.0) -> np.ndarray:
+def select(pts, cx, cd, tol: float, banned=None, smallest=0.0) -> np.ndarray:
     """Indices of an independent set of candidates (decreasing ball radius ``d``).
 
     A candidate is dropped when it lies within ``tol`` of a sample (it would duplicate
     one) or of a ``banned`` point, when its ball is smaller than ``smallest`` (near a
-    singular point of the surface Chew's rule would insert without end), or within ``d``
-    of a candidate taken before it.
+    singular point of the surface Chew's rule would insert without end; a scalar or one
+    per candidate), or within ``d`` of a candidate taken before it.
     """
     if cx.shape[0] == 0:
         return np.zeros(0, np.int64)

@@ -386,12 +386,13 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
         drop = np.flatnonzero(~used[n0:]) + n0
         if drop.size:
             banned = np.concatenate([banned, pts[drop]])
-        take = _R.select(pts, cx, cd, tol, banned, _R._MIN_SCALE * float(rho.min()))
+        smallest = np.where(ck == _R.BLOB, 0.0, _R._MIN_SCALE * float(rho.min()))
+        take = _R.select(pts, cx, cd, tol, banned, smallest)
         take = take[: max(0, limit - (pts.shape[0] - n0))]
         if take.size == 0 and drop.size == 0:
             break
         rounds += 1
-        inserted += np.bincount(ck[take], minlength=inserted.size)
+        inserted += np.bincount(np.where(ck[take] == _R.BLOB, 4, ck[take]), minlength=inserted.size)
         keep = np.ones(pts.shape[0], bool)
         keep[drop] = False
         pts = np.concatenate([pts[keep], cx[take]])

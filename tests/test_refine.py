@@ -16,7 +16,7 @@ from skimage.measure import marching_cubes
 
 import isojax
 from isojax import _refine, _repair
-from isojax.delaunay import Facets
+from isojax.delaunay import Facets, _Cells
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
@@ -130,6 +130,26 @@ def test_random_field_certified_with_marching_cubes_topology():
     assert min_angle(trimesh.Trimesh(mesh.vertices, mesh.faces[rdt], process=False)) >= 26.0 - 1e-6
 
 
+def test_random_field_fine_radius_certified_with_every_angle_bounded():
+    """The issue's field at r = 0.01: the plain mesh has a non-manifold edge (control);
+    refinement's edge repair makes two faces at 18.8 deg, off the angle theorem, and the
+    exact surface point nearest each one's circumcentre (found along the field's
+    gradient at the circumcentre) is inserted until every angle of the whole mesh, the
+    repaired faces included, is above Chew's bound (26 deg)."""
+    vol = random_field(48, seed=0)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.01)
+    plain = isojax.restricted_delaunay(pd, surf, refine=False)
+    assert plain.metadata["non_manifold_edges"] > 0
+    mesh = isojax.restricted_delaunay(pd, surf, refine=True)
+    md = mesh.metadata
+    assert md["certified"] and exact(mesh, vol, 0.0)
+    assert md["violations_left"]["quality"] == 0 and md["inserted_by_kind"]["quality"] > 0
+    assert min_angle(mesh) >= 26.0 - 1e-6
+    # the inserted points are exact surface points
+    assert _Cells(surf).residual(mesh.vertices[len(pd) :]).max() < 1e-9
+
+
 def _facets(faces):
     """A mesh as refinement sees it, with no facet crossed an even number of times."""
     faces = np.asarray(faces, np.int64)
@@ -239,6 +259,43 @@ def test_adaptive_mesh_closes_with_refinement():
         mesh = isojax.restricted_delaunay(pd, surf, inside="below", refine=True)
         assert mesh.metadata["certified"] and exact(mesh, vol, 0.0)
         assert min_angle(mesh) >= 25.0
+
+
+def test_bare_blob_gets_points_on_both_sides_of_its_thin_axis():
+    """A blob around one voxel node, thin along x (0.15 voxel) and wider along y and z, far
+    smaller than r: the points given to a component with no triangle of its own are exact
+    surface points of that blob on both sides of every axis (the ray crossings from its
+    centre: an octahedron, whose Delaunay tetrahedra have their circumcentres inside).
+    Negative control: its four probes in farthest-point order (the earlier rule) keep one
+    side of the thin axis only. The whole mesh, refined, is certified with marching
+    cubes' topology."""
+    n = 40
+    x = np.arange(n, dtype=np.float64)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    big = 10.0 - np.sqrt((X - 14) ** 2 + (Y - 20) ** 2 + (Z - 20) ** 2) / 0.93  # steep
+    blob = 1.0 - np.sqrt(((X - 31.02) / 0.1) ** 2 + ((Y - 20.05) / 0.6) ** 2 + ((Z - 20.03) / 0.6) ** 2)
+    vol = isojax.Volume(-np.maximum(big, blob).astype(np.float32), spacing=1.0 / (n - 1))
+    surf = isojax.isosurface(vol, 0.0)
+    cells = _Cells(surf)
+    probes = _refine.Probes(isojax.quality.marching_cubes(surf, refine=1, inside="below"))
+    assert probes.components == 2
+    small = int(np.argmin(np.bincount(probes.label)))
+    which = np.arange(probes.components) == small
+    pts, d = _refine._spread_probes(probes, which, cells)
+    assert cells.residual(pts).max() < 1e-9 and d.min() > 0
+    assert np.all(probes.label[probes.tree.query(pts)[1]] == small)
+    p = probes.points[probes.label == small]
+    assert np.all(np.ptp(pts, axis=0) >= 0.9 * np.ptp(p, axis=0))  # every axis spanned
+    # control: the earlier rule, four probes in farthest-point order, keeps one side of
+    # the thin axis only (a tetrahedron whose circumcentre lies outside the blob)
+    take, dist = [0], np.linalg.norm(p - p[0], axis=1)
+    for _ in range(3):
+        take.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(p - p[take[-1]], axis=1))
+    assert np.ptp(p[take, 0]) < 0.6 * np.ptp(p[:, 0])
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.1)
+    mesh = isojax.restricted_delaunay(pd, surf, refine=True)
+    assert mesh.metadata["certified"] and exact(mesh, vol, 0.0)
 
 
 def test_voronoi_edge_crossings_are_counted_exactly():
