@@ -124,18 +124,28 @@ def repair_edges(pts, faces, cells, sign, reach, passes: int = 3):
         bad = code[mult > 2]
         if bad.size == 0:
             break
-        current = {tuple(sorted(f)): tuple(f) for f in faces.tolist()}
-        edge_count = dict(zip(code.tolist(), mult.tolist(), strict=True))
+        bu, bv = bad // n, bad % n
+        mids = 0.5 * (pts[bu] + pts[bv])
+        rads = 3.0 * np.maximum.reduce(
+            [reach[bu], reach[bv], np.linalg.norm(pts[bu] - pts[bv], axis=1)]
+        )
+        locals_ = tree.query_ball_point(mids, rads)
+        # only faces with a vertex in some neighbourhood can change; every face of an
+        # edge between two such vertices is among them, so their edge counts are whole
+        near = np.zeros(n, bool)
+        near[np.concatenate([np.asarray(x, np.int64) for x in locals_])] = True
+        insub = near[faces].any(axis=1)
+        sub = faces[insub]
+        current = {tuple(sorted(f)): tuple(f) for f in sub.tolist()}
+        se = np.sort(sub[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        scode, smult = np.unique(se[:, 0] * n + se[:, 1], return_counts=True)
+        edge_count = dict(zip(scode.tolist(), smult.tolist(), strict=True))
         touched = set()
-        for c in bad.tolist():
+        for c, mid, rad, local in zip(bad.tolist(), mids, rads.tolist(), locals_, strict=True):
             u, v = c // n, c % n
             if u in touched or v in touched:
                 continue  # one edge at a time per neighbourhood, then re-check
-            mid = 0.5 * (pts[u] + pts[v])
-            rad = 3.0 * max(
-                float(reach[u]), float(reach[v]), float(np.linalg.norm(pts[u] - pts[v]))
-            )
-            local = np.asarray(tree.query_ball_point(mid, rad), np.int64)
+            local = np.asarray(local, np.int64)
             if local.size < 5:
                 continue
             try:
@@ -222,7 +232,7 @@ def repair_edges(pts, faces, cells, sign, reach, passes: int = 3):
                 edge_count[k] = edge_count.get(k, 0) + dv
             moved += len(flip)
             touched.update(ring.ravel().tolist())
-        faces = np.array(list(current.values()), np.int64).reshape(-1, 3)
+        faces = np.concatenate([faces[~insub], np.array(list(current.values()), np.int64).reshape(-1, 3)])
     return faces, moved
 
 
