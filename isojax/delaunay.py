@@ -57,7 +57,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from . import _frame, _repair
+from . import _frame, _manifold, _repair
 from . import _kernels as K
 from . import _refine as _R
 from ._rdt import facets as _facets
@@ -166,6 +166,7 @@ def restricted_delaunay(
     *,
     inside: str = "auto",
     refine: bool = False,
+    repair: bool = True,
     max_points: int | None = None,
 ) -> trimesh.Trimesh:
     """Mesh Poisson-disk samples by the restricted Delaunay triangulation.
@@ -197,6 +198,16 @@ def restricted_delaunay(
         below ``r``) it may not. ``False`` is the paper's plain construction
         (facets crossed an odd number of times: the same where the topological
         ball property holds, and closed and oriented everywhere).
+    repair : bool
+        On by default, for a closed surface (one the volume's box does not cut): make
+        the mesh a closed 2-manifold with every sample in a triangle where it can, by
+        moving Delaunay tetrahedra across it (:mod:`isojax._manifold`; guaranteed
+        whenever the mesh is the boundary of a union of Delaunay tetrahedra, which the
+        plain construction always is). The faces it makes are Delaunay but not
+        restricted Delaunay (``metadata["repaired"]``), outside the angle theorem, and
+        where the plain mesh was not a manifold the topology is the repair's: compare
+        it with the surface's by ``refine``, whose ``certified`` judges the repaired
+        mesh. ``refine=False, repair=False`` is the paper's plain construction.
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -258,9 +269,15 @@ def restricted_delaunay(
 
     fc = _triangulate(pts, rho, uniform, cells, sign)
     report = None
+    manifold = repair and not sides.any()  # a closed surface
     if refine:
         limit = _check_max_points(max_points, n)
-        pts, fc, report = _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit)
+        pts, fc, report = _refine_loop(
+            pts, rho, fc, cells, sign, near_box, surf, inside, limit, manifold
+        )
+    elif manifold:
+        fc, moved, attached = _made_manifold(pts, fc)
+        report = dict(moved_tetrahedra=moved, attached=attached)
     faces, xs = fc.faces, fc.crossings
 
     mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
@@ -347,7 +364,7 @@ def _triangulate(pts, rho, uniform, cells, sign) -> Facets:
     return Facets(faces[odd], xs[odd], segs[odd], faces[~odd], segs[~odd])
 
 
-def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
+def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit, manifold):
     """Insert surface points until the RDT has the topological ball property (``_refine``)."""
     from .quality import marching_cubes
 
@@ -401,6 +418,11 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
         fc, moved, split = _repaired(pts, fc, cells, sign, float(rho.max()))
     names = (*_R.KINDS, "quality")
     _, counts, pts, fc, moved, split = best
+    if manifold:  # the best round made a closed 2-manifold, and judged again
+        fc, m2, s2 = _made_manifold(pts, fc)
+        if m2 or s2:
+            moved, split = moved + m2, split + s2
+            counts = _R.analyse(pts, fc, cells, near_box, probes, _R.RATIO)[0]
     left = {k: int(v) for k, v in counts.items()}
     return (
         pts,
@@ -419,6 +441,19 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit):
             probe_components=probes.components,
         ),
     )
+
+
+def _made_manifold(pts, fc: Facets):
+    """``fc`` made a closed 2-manifold (:func:`isojax._manifold.manifold_faces`), the
+    tetrahedra moved and the samples attached; unchanged where the mesh is not the
+    boundary of a union of Delaunay tetrahedra."""
+    out = _manifold.manifold_faces(pts, fc.faces)
+    if out is None:
+        return fc, 0, 0
+    faces, moved, attached = out
+    if moved or attached:
+        fc = _with_faces(fc, faces, pts)
+    return fc, moved, attached
 
 
 def _repaired(pts, fc: Facets, cells, sign, r: float):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.spatial import Delaunay
-from test_refine import random_field
+from scipy.spatial import Delaunay, cKDTree
+from test_refine import DATA, random_field
 
 import isojax
 from isojax import _rdt
@@ -82,7 +82,7 @@ def test_sphere_guarantees_and_orientation(key):
 )
 def test_closed_surfaces_euler(key, vol, r, euler):
     pd, surf = _mps(key, vol, r)
-    mesh = restricted_delaunay(pd, surf, refine=False)  # the paper's theorem: plain RDT
+    mesh = restricted_delaunay(pd, surf, refine=False, repair=False)  # the paper's theorem: plain RDT
     _check_guarantees(mesh, pd)
     _closed_manifold(mesh, euler)
     # valence 5-7 for nearly every vertex
@@ -164,7 +164,7 @@ def _plane_volume(n=12):
 def test_plane_patch_is_a_disk(key):
     """Exactly coplanar samples (qhull's QH6154 case) mesh into a disk."""
     pd, surf = _mps(key, _plane_volume(), 0.05)
-    mesh = restricted_delaunay(pd, surf, refine=False)
+    mesh = restricted_delaunay(pd, surf, refine=False, repair=False)
     _check_guarantees(mesh, pd)
     md = mesh.metadata
     assert md["euler"] == 1 and md["non_manifold_edges"] == 0
@@ -331,7 +331,7 @@ def test_mesh_is_the_boundary_of_the_inside_delaunay_tetrahedra(key):
     are not that set, and leave holes or non-manifold edges on this field."""
     vol = random_field(48, 0, 2.5)  # the issue's field: holes under the old rule
     pd, surf = _mps(key, vol, 0.02)
-    mesh = restricted_delaunay(pd, surf)
+    mesh = restricted_delaunay(pd, surf, repair=False)  # the paper's plain construction
     ours = {tuple(sorted(f)) for f in mesh.faces.tolist()}
     oracle = _inside_tetrahedra_boundary(pd.points, vol)
     assert ours == oracle, (len(ours - oracle), len(oracle - ours))
@@ -363,7 +363,7 @@ def test_plain_mesh_is_a_closed_oriented_cycle(seed, sigma, radius):
     union of tetrahedra), and every angle keeps the theorem's 30 deg."""
     vol = random_field(24, seed, sigma)
     pd, surf = _mps(jax.random.key(seed), vol, radius)
-    mesh = restricted_delaunay(pd, surf)
+    mesh = restricted_delaunay(pd, surf, repair=False)
     f = mesh.faces
     e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, mult = np.unique(e, axis=0, return_counts=True)
@@ -374,3 +374,110 @@ def test_plain_mesh_is_a_closed_oriented_cycle(seed, sigma, radius):
     assert np.array_equal(fwd, np.bincount(d[:, 1] * n + d[:, 0], minlength=n * n))
     if len(f):
         assert np.degrees(mesh.face_angles).min() >= 30 - 1e-4
+
+
+def _fans(faces, n):
+    """Per vertex: the number of cycles its faces' opposite edges form (1 for a manifold
+    vertex), or -1 where an opposite-edge endpoint has other than two (not a cycle)."""
+    out = np.zeros(n, np.int64)
+    for v in np.unique(faces):
+        opp = [tuple(x for x in f if x != v) for f in faces[np.any(faces == v, axis=1)].tolist()]
+        deg = {}
+        for a, b in opp:
+            deg[a] = deg.get(a, 0) + 1
+            deg[b] = deg.get(b, 0) + 1
+        if any(k != 2 for k in deg.values()):
+            out[v] = -1
+            continue
+        g = {}
+        for a, b in opp:
+            g.setdefault(a, []).append(b)
+            g.setdefault(b, []).append(a)
+        seen, cycles = set(), 0
+        for a in g:
+            if a in seen:
+                continue
+            cycles += 1
+            stack = [a]
+            while stack:
+                x = stack.pop()
+                if x not in seen:
+                    seen.add(x)
+                    stack.extend(g[x])
+        out[v] = cycles
+    return out
+
+
+def _assert_closed_manifold(mesh, pts):
+    """Every edge in exactly two faces, once each way; every used vertex one fan; every
+    face a face of qhull's Delaunay tetrahedra."""
+    f = np.asarray(mesh.faces)
+    n = len(pts)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, mult = np.unique(e, axis=0, return_counts=True)
+    assert np.all(mult == 2)
+    d = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    assert np.unique(d, axis=0).shape[0] == d.shape[0]  # each directed edge once
+    fans = _fans(f, n)
+    assert np.all(fans[np.unique(f)] == 1)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    tet = Delaunay(pts).simplices
+    tf = {tuple(sorted(x)) for t in tet.tolist() for x in ((t[0], t[1], t[2]), (t[0], t[1], t[3]),
+                                                           (t[0], t[2], t[3]), (t[1], t[2], t[3]))}
+    assert {tuple(sorted(x)) for x in f.tolist()} <= tf
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    sigma=st.floats(1.5, 3.0),
+    radius=st.sampled_from([0.03, 0.045, 0.06]),
+)
+def test_default_mesh_is_a_closed_manifold(seed, sigma, radius):
+    """On any smooth random field, the default mesh (repaired) is a closed, oriented
+    2-manifold whose faces are Delaunay faces, no sample left out that the plain mesh
+    used, and the restricted Delaunay faces keep the theorem's 30 deg."""
+    vol = random_field(24, seed, sigma)
+    pd, surf = _mps(jax.random.key(seed), vol, radius)
+    mesh = restricted_delaunay(pd, surf)
+    if len(mesh.faces) == 0:
+        return
+    _assert_closed_manifold(mesh, np.asarray(pd.points))
+    plain = restricted_delaunay(pd, surf, repair=False)
+    assert mesh.metadata["isolated_vertices"] <= plain.metadata["isolated_vertices"]
+    rdt = ~mesh.metadata["repaired"]
+    assert np.degrees(mesh.face_angles[rdt]).min(initial=90) >= 30 - 1e-4
+
+
+def test_repair_makes_ct_meshes_closed_manifolds():
+    """headsq (closed, level 500.5, r = 0.012): the plain mesh has non-manifold edges and
+    vertices (negative control); the default mesh is a closed 2-manifold of Delaunay
+    faces that trimesh calls watertight, with the samples of no triangle attached, and
+    it changes only faces near the plain mesh's defects."""
+    nrrd = pytest.importorskip("nrrd")
+    path = DATA / "headsq.nrrd"
+    if not path.exists():
+        pytest.skip(f"no CT data at {path}")
+    v, hdr = nrrd.read(str(path))
+    sp = np.abs(np.diag(np.asarray(hdr["space directions"], float)))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=sp), 500.5, inside="above", width=2)
+    surf = isojax.isosurface(vol, 500.5)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
+    plain = restricted_delaunay(pd, surf, repair=False)
+    pts = np.asarray(pd.points)
+    assert plain.metadata["non_manifold_edges"] > 0 or np.any(_fans(plain.faces, len(pts)) != 1)
+    mesh = restricted_delaunay(pd, surf)
+    _assert_closed_manifold(mesh, pts)
+    md = mesh.metadata
+    assert md["attached"] > 0 and md["isolated_vertices"] < plain.metadata["isolated_vertices"]
+    # the faces that changed lie near the plain mesh's defects
+    old = {tuple(sorted(f)) for f in plain.faces.tolist()}
+    new = {tuple(sorted(f)) for f in mesh.faces.tolist()}
+    changed = np.array(sorted(old ^ new))
+    e = np.sort(plain.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    code, mult = np.unique(e, axis=0, return_counts=True)
+    used = np.zeros(len(pts), bool)
+    used[plain.faces.ravel()] = True
+    defects = np.concatenate([pts[code[mult != 2].ravel()], pts[~used]])
+    dist, _ = cKDTree(defects).query(pts[changed].mean(axis=1))
+    assert np.quantile(dist, 0.9) < 4 * pd.radius * pd.scale

@@ -80,7 +80,7 @@ def test_random_field_report_and_never_worse_than_plain():
     assert info.maximal
     mesh = isojax.restricted_delaunay(pd, surf, refine=True)
     md = mesh.metadata
-    plain = isojax.restricted_delaunay(pd, surf, refine=False)
+    plain = isojax.restricted_delaunay(pd, surf, refine=False, repair=False)
     assert "certified" not in plain.metadata
     assert sum(md["violations"][k] for k in _refine.KINDS) > 0  # the plain mesh has some
     assert _tbp(md) <= sum(md["violations"][k] for k in _refine.KINDS)
@@ -116,7 +116,7 @@ def test_random_field_certified_with_marching_cubes_topology():
     vol = random_field(48, seed=0)
     surf = isojax.isosurface(vol, 0.0)
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.02)
-    plain = isojax.restricted_delaunay(pd, surf, refine=False)
+    plain = isojax.restricted_delaunay(pd, surf, refine=False, repair=False)
     assert not exact(plain, vol, 0.0)  # negative control: the same checks fail unrefined
     assert topology(plain.faces, len(plain.vertices)) != mc_topology(vol, 0.0)
     mesh = isojax.restricted_delaunay(pd, surf, refine=True)
@@ -139,7 +139,7 @@ def test_random_field_fine_radius_certified_with_every_angle_bounded():
     vol = random_field(48, seed=0)
     surf = isojax.isosurface(vol, 0.0)
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.01)
-    plain = isojax.restricted_delaunay(pd, surf, refine=False)
+    plain = isojax.restricted_delaunay(pd, surf, refine=False, repair=False)
     assert plain.metadata["non_manifold_edges"] > 0
     mesh = isojax.restricted_delaunay(pd, surf, refine=True)
     md = mesh.metadata
@@ -386,7 +386,7 @@ def test_headsq_closed_exact(key):
     vol = isojax.close_surface(isojax.Volume(v, spacing=sp), level, inside="above", width=2)
     surf = isojax.isosurface(vol, level)
     pd, _ = isojax.poisson_disk(key, surf, radius=0.012)
-    plain = isojax.restricted_delaunay(pd, surf, inside="above", refine=False)
+    plain = isojax.restricted_delaunay(pd, surf, inside="above", refine=False, repair=False)
     assert not exact(plain, vol, level)  # the gap of issue 14
     mesh = isojax.restricted_delaunay(pd, surf, inside="above", refine=True, max_points=2000)
     md = mesh.metadata
@@ -402,7 +402,7 @@ def test_attach_isolated_splits_a_delaunay_face():
     vol = random_field(32, seed=3)
     surf = isojax.isosurface(vol, 0.0)
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.03)
-    mesh = isojax.restricted_delaunay(pd, surf)
+    mesh = isojax.restricted_delaunay(pd, surf, repair=False)
     far = np.asarray(mesh.vertices).mean(axis=0) + 10.0
     pts, faces = np.vstack([mesh.vertices, far]), np.asarray(mesh.faces)
     n = len(pts)
@@ -443,7 +443,7 @@ def test_repair_edges_makes_the_mesh_manifold():
     vol = random_field(32, seed=3)
     surf = isojax.isosurface(vol, 0.0)
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.03)
-    mesh = isojax.restricted_delaunay(pd, surf)
+    mesh = isojax.restricted_delaunay(pd, surf, repair=False)
     pts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     n = len(pts)
 

@@ -1,0 +1,487 @@
+"""A closed 2-manifold from the mesh's union of Delaunay tetrahedra (docs/design.md §7).
+
+The restricted Delaunay mesh of a closed surface is the boundary of a union ``U`` of
+Delaunay tetrahedra (those with inside circumcentres, :mod:`isojax.delaunay`). That
+boundary is closed and oriented, but where the sample is too coarse for the surface,
+tetrahedra of ``U`` touch along an edge or at a vertex only, and the boundary is not a
+manifold there. This module changes ``U`` until its boundary is a 2-manifold:
+
+1. ``U`` is recovered from the mesh: the tetrahedra of the full Delaunay triangulation
+   (qhull) labelled by a flood fill from its hull (outside), crossing a mesh face
+   switches the side. A mesh face that is not a Delaunay face, or a side that the fill
+   reaches both ways, means the mesh is not such a boundary: nothing is changed.
+2. **The manifold test at a vertex** ``v``: the tetrahedra around ``v`` are the triangles
+   of its link (a sphere; a disk plus the hull's exterior for a hull vertex). The
+   boundary of ``U`` is a manifold at ``v`` iff the link triangles of ``U`` form an
+   empty set, the whole sphere, or a closed disk: connected, with a connected
+   complement, and one contiguous run around every edge at ``v`` (a region of a sphere
+   with both sides connected and no pinch is a disk, by the Jordan curve theorem).
+3. **Carve, then grow back**: every tetrahedron of ``U`` at a vertex that fails the test
+   is taken out, until none fails (each round removes tetrahedra, so this ends). The
+   tetrahedra taken out are then put back one at a time, in passes until none can be,
+   whenever the test passes at their four vertices afterwards. The result is a subset
+   of ``U`` whose boundary is a closed, oriented 2-manifold (every vertex passes, so
+   every edge has two triangles and every vertex one fan).
+4. **No sample left out**: a sample whose tetrahedra all lie on one side (in no
+   triangle) gets one of them, with a face on the boundary, moved to the other side,
+   where the test passes at its four vertices; of those, the one whose three new
+   triangles have the largest smallest angle. Moving it glues a ball along one disk.
+
+The topology where ``U`` was not a manifold is that of the carved-and-regrown union, not
+necessarily the surface's: refinement (:mod:`isojax._refine`) checks it like any other.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["manifold_faces"]
+
+_MAX_CARVE = 64  # carving rounds (each removes tetrahedra; they stop far sooner)
+_GENTLE = 8  # of which the first remove only the smaller pieces at a failing vertex
+
+
+@numba.njit(cache=True, nogil=True)
+def _label(nbr, wall):
+    """Inside (1) / outside (0) per tetrahedron by a flood fill from the hull; conflicts."""
+    m = nbr.shape[0]
+    lab = np.full(m, -1, np.int8)
+    queue = np.empty(m, np.int64)
+    head, tail = 0, 0
+    for t in range(m):
+        for i in range(4):
+            if nbr[t, i] < 0:
+                s = np.int8(1 if wall[t, i] else 0)
+                if lab[t] < 0:
+                    lab[t] = s
+                    queue[tail] = t
+                    tail += 1
+    conflicts = 0
+    for t in range(m):
+        for i in range(4):
+            if nbr[t, i] < 0 and lab[t] != (1 if wall[t, i] else 0):
+                conflicts += 1
+    while head < tail:
+        t = queue[head]
+        head += 1
+        for i in range(4):
+            u = nbr[t, i]
+            if u < 0:
+                continue
+            s = lab[t] ^ (1 if wall[t, i] else 0)
+            if lab[u] < 0:
+                lab[u] = s
+                queue[tail] = u
+                tail += 1
+            elif lab[u] != s:
+                conflicts += 1
+    for t in range(m):
+        if lab[t] < 0:
+            conflicts += 1
+    return lab, conflicts
+
+
+@numba.njit(cache=True, nogil=True)
+def _find(comp, x):
+    while comp[x] != x:
+        comp[x] = comp[comp[x]]
+        x = comp[x]
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
+def _local(v, tets, nbr, vptr, vtet):
+    """Adjacency of the tetrahedra around ``v`` across faces holding ``v`` (index ``d``
+    is the hull's exterior)."""
+    lo, hi = vptr[v], vptr[v + 1]
+    d = hi - lo
+    adj = np.full((d, 3), -1, np.int64)
+    for a in range(d):
+        t = vtet[lo + a]
+        j = 0
+        for i in range(4):
+            if tets[t, i] == v:
+                continue
+            u = nbr[t, i]
+            if u < 0:
+                adj[a, j] = d
+            else:  # the tetrahedra at v are sorted (vtet is grouped by vertex, stably)
+                adj[a, j] = np.searchsorted(vtet[lo:hi], u)
+            j += 1
+    return adj
+
+
+@numba.njit(cache=True, nogil=True)
+def _rings(v, tets, vptr, vtet):
+    """The tetrahedra around each edge ``(v, w)``: local indices grouped by ``w``
+    (``members[bounds[g]:bounds[g + 1]]``)."""
+    lo, hi = vptr[v], vptr[v + 1]
+    d = hi - lo
+    ws = np.empty(3 * d, np.int64)
+    at = np.empty(3 * d, np.int64)
+    q = 0
+    for a in range(d):
+        t = vtet[lo + a]
+        for i in range(4):
+            if tets[t, i] != v:
+                ws[q] = tets[t, i]
+                at[q] = a
+                q += 1
+    order = np.argsort(ws, kind="mergesort")
+    ws, members = ws[order], at[order]
+    bounds = [0]
+    for x in range(1, 3 * d):
+        if ws[x] != ws[x - 1]:
+            bounds.append(x)
+    bounds.append(3 * d)
+    return members, np.array(bounds)
+
+
+@numba.njit(cache=True, nogil=True)
+def _runs_ok(d, adj, inside_local, members, bounds):
+    """Every edge at the vertex has one run of inside tetrahedra around it."""
+    ring = np.zeros(d, np.bool_)
+    comp = np.arange(d)
+    for g in range(bounds.size - 1):
+        for x in range(bounds[g], bounds[g + 1]):
+            a = members[x]
+            if inside_local[a]:
+                ring[a] = True
+                comp[a] = a
+        root = -1
+        for x in range(bounds[g], bounds[g + 1]):
+            a = members[x]
+            if not ring[a]:
+                continue
+            for j in range(3):
+                b = adj[a, j]
+                if 0 <= b < d and ring[b]:
+                    ra, rb = _find(comp, a), _find(comp, b)
+                    if ra != rb:
+                        comp[ra] = rb
+        ok = True
+        for x in range(bounds[g], bounds[g + 1]):
+            a = members[x]
+            if ring[a]:
+                r = _find(comp, a)
+                if root >= 0 and r != root:
+                    ok = False
+                root = r
+        for x in range(bounds[g], bounds[g + 1]):
+            ring[members[x]] = False
+        if not ok:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _pieces(d, adj, mask):
+    """Connected pieces of the masked local tetrahedra: root per tetrahedron (-1 if not
+    masked) and each root's size."""
+    comp = np.arange(d)
+    for a in range(d):
+        if not mask[a]:
+            continue
+        for j in range(3):
+            b = adj[a, j]
+            if 0 <= b < d and mask[b]:
+                ra, rb = _find(comp, a), _find(comp, b)
+                if ra != rb:
+                    comp[ra] = rb
+    root = np.full(d, -1, np.int64)
+    size = np.zeros(d, np.int64)
+    for a in range(d):
+        if mask[a]:
+            root[a] = _find(comp, a)
+            size[root[a]] += 1
+    return root, size
+
+
+@numba.njit(cache=True, nogil=True)
+def _vertex_ok(v, tets, nbr, vptr, vtet, inside):
+    """The manifold test at vertex ``v`` (module notes, step 2)."""
+    lo, hi = vptr[v], vptr[v + 1]
+    d = hi - lo
+    nin = 0
+    for k in range(lo, hi):
+        nin += inside[vtet[k]]
+    if nin == 0 or nin == d:
+        return True  # no boundary at v, or (a hull vertex) the boundary meets the hull
+    adj = _local(v, tets, nbr, vptr, vtet)
+    mask = np.zeros(d, np.bool_)
+    for a in range(d):
+        mask[a] = inside[vtet[lo + a]] == 1
+    # (i) inside connected
+    _, size = _pieces(d, adj, mask)
+    if (size > 0).sum() > 1:
+        return False
+    # (ii) outside connected, with the hull's exterior joining the hull tetrahedra
+    root_o, size_o = _pieces(d, adj, ~mask)
+    at_hull = np.zeros(d, np.bool_)
+    for a in range(d):
+        if not mask[a]:
+            for j in range(3):
+                if adj[a, j] == d:
+                    at_hull[root_o[a]] = True
+    inner_pieces = ((size_o > 0) & ~at_hull).sum()
+    if inner_pieces + (1 if at_hull.any() else 0) > 1:
+        return False
+    # (iii) one inside run around every edge at v
+    members, bounds = _rings(v, tets, vptr, vtet)
+    return _runs_ok(d, adj, mask, members, bounds)
+
+
+@numba.njit(cache=True, nogil=True)
+def _all_ok(t, tets, nbr, vptr, vtet, inside):
+    for i in range(4):
+        if not _vertex_ok(tets[t, i], tets, nbr, vptr, vtet, inside):
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _fix(v, tets, nbr, vptr, vtet, inside, removed, added):
+    """A gentle repair at a failing vertex, in place: the inside tetrahedra around ``v``
+    in all but its largest inside piece go out; else (one inside piece) the outside ones
+    in all but the largest outside piece (and the hull's) come in; else those of all but
+    the largest inside run around each failing edge at ``v`` go out."""
+    lo, hi = vptr[v], vptr[v + 1]
+    d = hi - lo
+    adj = _local(v, tets, nbr, vptr, vtet)
+    mask = np.zeros(d, np.bool_)
+    for a in range(d):
+        mask[a] = inside[vtet[lo + a]] == 1
+    root, size = _pieces(d, adj, mask)
+    big = np.argmax(size)
+    if (size > 0).sum() > 1:
+        for a in range(d):
+            if mask[a] and root[a] != big:
+                inside[vtet[lo + a]] = 0
+                removed[vtet[lo + a]] = True
+        return
+    # one inside piece but several outside ones (inside wraps around v): the outside
+    # pieces not reaching the hull, all but the largest, come in
+    out_mask = ~mask
+    hull = np.zeros(d, np.bool_)
+    for a in range(d):
+        for j in range(3):
+            if adj[a, j] == d:
+                hull[a] = True
+    root_o, size_o = _pieces(d, adj, out_mask)
+    if (size_o > 0).sum() > 1:
+        keep = np.zeros(d, np.bool_)  # roots kept outside: the largest and the hull's
+        keep[np.argmax(size_o)] = True
+        for a in range(d):
+            if hull[a] and out_mask[a]:
+                keep[root_o[a]] = True
+        for a in range(d):
+            if out_mask[a] and not keep[root_o[a]]:
+                inside[vtet[lo + a]] = 1
+                added[vtet[lo + a]] = True
+        return
+    members, bounds = _rings(v, tets, vptr, vtet)
+    ring = np.zeros(d, np.bool_)
+    for g in range(bounds.size - 1):
+        for x in range(bounds[g], bounds[g + 1]):
+            ring[members[x]] = mask[members[x]]
+        r2, s2 = _pieces(d, adj, ring)
+        if (s2 > 0).sum() > 1:
+            keep = np.argmax(s2)
+            for x in range(bounds[g], bounds[g + 1]):
+                b = members[x]
+                if ring[b] and r2[b] != keep:
+                    inside[vtet[lo + b]] = 0
+                    removed[vtet[lo + b]] = True
+                    mask[b] = False
+        for x in range(bounds[g], bounds[g + 1]):
+            ring[members[x]] = False
+
+
+@numba.njit(cache=True, nogil=True)
+def _carve_and_grow(tets, nbr, vptr, vtet, inside, n, gentle):
+    """Step 3 of the module notes, in place on ``inside``; returns tetrahedra moved."""
+    m = tets.shape[0]
+    removed = np.zeros(m, np.bool_)
+    added = np.zeros(m, np.bool_)
+    bad = np.zeros(n, np.bool_)
+    for v in range(n):
+        if vptr[v + 1] > vptr[v] and not _vertex_ok(v, tets, nbr, vptr, vtet, inside):
+            bad[v] = True
+    for it in range(_MAX_CARVE):
+        any_bad = False
+        before = removed | added
+        for v in range(n):
+            if not bad[v]:
+                continue
+            any_bad = True
+            if it < gentle:
+                _fix(v, tets, nbr, vptr, vtet, inside, removed, added)
+            else:
+                for k in range(vptr[v], vptr[v + 1]):
+                    t = vtet[k]
+                    if inside[t]:
+                        inside[t] = 0
+                        removed[t] = True
+        if not any_bad:
+            break
+        check = np.zeros(n, np.bool_)
+        for t in np.flatnonzero((removed | added) & ~before):
+            for i in range(4):
+                check[tets[t, i]] = True
+        for v in range(n):
+            if bad[v]:
+                check[v] = True
+        bad[:] = False
+        for v in range(n):
+            if check[v] and not _vertex_ok(v, tets, nbr, vptr, vtet, inside):
+                bad[v] = True
+    # grow back
+    cand = np.flatnonzero(removed & ~added)
+    back = 0
+    changed = True
+    while changed:
+        changed = False
+        for k in range(cand.size):
+            t = cand[k]
+            if inside[t]:
+                continue
+            inside[t] = 1
+            if _all_ok(t, tets, nbr, vptr, vtet, inside):
+                changed = True
+                back += 1
+            else:
+                inside[t] = 0
+    return int((removed ^ added).sum()) - back
+
+
+@numba.njit(cache=True, nogil=True)
+def _min_angle(p, a, b, c):
+    tri = np.array([a, b, c, a, b])
+    best = 4.0
+    for k in range(3):
+        e1 = p[tri[k + 1]] - p[tri[k]]
+        e2 = p[tri[k + 2]] - p[tri[k]]
+        cs = np.dot(e1, e2) / max(np.sqrt(np.dot(e1, e1) * np.dot(e2, e2)), 1e-300)
+        best = min(best, np.arccos(min(1.0, max(-1.0, cs))))
+    return best
+
+
+@numba.njit(cache=True, nogil=True)
+def _attach(pts, tets, nbr, vptr, vtet, inside, used):
+    """Step 4 of the module notes, in place; returns the number of samples attached."""
+    n = vptr.size - 1
+    done = 0
+    for v in range(n):
+        if used[v] or vptr[v + 1] == vptr[v]:
+            continue
+        best_t, best_a = -1, -1.0
+        for k in range(vptr[v], vptr[v + 1]):
+            t = vtet[k]
+            j = 0
+            for i in range(4):
+                if tets[t, i] == v:
+                    j = i
+            u = nbr[t, j]  # across the face opposite v
+            other = 0 if u < 0 else inside[u]
+            if other == inside[t]:
+                continue  # that face is not on the boundary
+            inside[t] ^= 1
+            if _all_ok(t, tets, nbr, vptr, vtet, inside):
+                f = np.empty(3, np.int64)
+                q = 0
+                for i in range(4):
+                    if i != j:
+                        f[q] = tets[t, i]
+                        q += 1
+                ang = min(
+                    _min_angle(pts, v, f[0], f[1]),
+                    min(_min_angle(pts, v, f[1], f[2]), _min_angle(pts, v, f[2], f[0])),
+                )
+                if ang > best_a:
+                    best_t, best_a = t, ang
+            inside[t] ^= 1
+        if best_t >= 0:
+            inside[best_t] ^= 1
+            for i in range(4):
+                used[tets[best_t, i]] = True
+            done += 1
+    return done
+
+
+@numba.njit(cache=True, nogil=True)
+def _boundary(pts, tets, nbr, inside):
+    """Faces between inside and outside tetrahedra, wound outward (away from inside)."""
+    m = tets.shape[0]
+    out = np.empty((4 * m, 3), np.int64)
+    k = 0
+    for t in range(m):
+        if not inside[t]:
+            continue
+        for i in range(4):
+            u = nbr[t, i]
+            if u >= 0 and inside[u]:
+                continue
+            a, b, c = tets[t, (i + 1) % 4], tets[t, (i + 2) % 4], tets[t, (i + 3) % 4]
+            nrm = np.cross(pts[b] - pts[a], pts[c] - pts[a])
+            if np.dot(nrm, pts[tets[t, i]] - pts[a]) > 0.0:
+                b, c = c, b
+            out[k, 0], out[k, 1], out[k, 2] = a, b, c
+            k += 1
+    return out[:k]
+
+
+def _rows(x: np.ndarray, n: int) -> np.ndarray:
+    """Each row of vertex indices (< ``n``) as one comparable value, in any order."""
+    x = np.sort(x, axis=1)
+    if n < 1 << 21:  # three indices fit in 63 bits
+        return (x[:, 0] * n + x[:, 1]) * n + x[:, 2]
+    x = np.ascontiguousarray(x, np.int64)
+    return x.view(np.dtype((np.void, 8 * x.shape[1]))).ravel()
+
+
+def manifold_faces(pts: np.ndarray, faces: np.ndarray):
+    """Faces of a closed 2-manifold close to the mesh ``faces`` (the module notes).
+
+    Returns ``(faces, moved, attached)``, or ``None`` when ``faces`` is not the boundary
+    of a union of the Delaunay tetrahedra of ``pts`` (then nothing can be said).
+    """
+    from scipy.spatial import Delaunay
+
+    n = pts.shape[0]
+    try:
+        tri = Delaunay(pts)
+    except Exception:  # noqa: BLE001 - qhull refuses flat or tiny sets
+        return None
+    tets = np.ascontiguousarray(tri.simplices, np.int64)
+    nbr = np.ascontiguousarray(tri.neighbors, np.int64)
+    m = tets.shape[0]
+    opp = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    tf = _rows(tets[:, opp].reshape(-1, 3), n)
+    mf = _rows(faces, n)
+    order = np.argsort(tf, kind="stable")
+    at = np.minimum(np.searchsorted(tf[order], mf), tf.size - 1)
+    if not np.all(tf[order][at] == mf):
+        return None  # a mesh face that is not a Delaunay face
+    wall = np.zeros((m, 4), bool)
+    t, i = np.divmod(order[at], 4)
+    wall[t, i] = True
+    # the same face seen from the tetrahedron on its other side
+    u = nbr[t, i]
+    ok = u >= 0
+    wall[u[ok], np.argmax(nbr[u[ok]] == t[ok, None], axis=1)] = True
+    lab, conflicts = _label(nbr, wall)
+    if conflicts:
+        return None
+    vtet = np.argsort(tets.ravel(), kind="stable") // 4
+    vptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(tets.ravel(), minlength=n), out=vptr[1:])
+    inside = lab.astype(np.int8)
+    moved = _carve_and_grow(tets, nbr, vptr, vtet, inside, n, _GENTLE)
+    used = np.zeros(n, bool)
+    out = _boundary(pts, tets, nbr, inside)
+    used[out.ravel()] = True
+    attached = _attach(pts, tets, nbr, vptr, vtet, inside, used)
+    if attached:
+        out = _boundary(pts, tets, nbr, inside)
+    return out, int(moved), int(attached)
