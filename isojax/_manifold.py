@@ -16,16 +16,25 @@ manifold there. This module changes ``U`` until its boundary is a 2-manifold:
    empty set, the whole sphere, or a closed disk: connected, with a connected
    complement, and one contiguous run around every edge at ``v`` (a region of a sphere
    with both sides connected and no pinch is a disk, by the Jordan curve theorem).
-3. **Carve, then grow back**: every tetrahedron of ``U`` at a vertex that fails the test
-   is taken out, until none fails (each round removes tetrahedra, so this ends). The
-   tetrahedra taken out are then put back one at a time, in passes until none can be,
-   whenever the test passes at their four vertices afterwards. The result is a subset
-   of ``U`` whose boundary is a closed, oriented 2-manifold (every vertex passes, so
-   every edge has two triangles and every vertex one fan).
+3. **Repair, then grow back**: at each vertex that fails the test, the tetrahedra of all
+   but the largest inside piece around it leave ``U``; where the inside is one piece but
+   the outside is several, the outside ones of all but the largest (and the hull's)
+   join it; where both are one piece, all but the largest inside run around each
+   failing edge leave. The vertices of the tetrahedra moved are tested again, for 8
+   rounds; then, for 8 more, all the tetrahedra of the smaller side at a failing
+   vertex move, and after that all of its inside ones (``U`` then only shrinks, so
+   this ends). The tetrahedra taken out of ``U`` are then put back one at a time, in
+   passes until none can be, whenever the test passes at their four vertices
+   afterwards. Every vertex passes in the end, so the boundary is a closed, oriented
+   2-manifold: every edge has two triangles, every vertex one fan.
 4. **No sample left out**: a sample whose tetrahedra all lie on one side (in no
    triangle) gets one of them, with a face on the boundary, moved to the other side,
-   where the test passes at its four vertices; of those, the one whose three new
-   triangles have the largest smallest angle. Moving it glues a ball along one disk.
+   where the test passes at its four vertices and the tetrahedron is not flat (its
+   apex at least ``0.2`` times the face's longest edge above it: a flat one folds its
+   new faces over the old face's neighbours, which TetGen refuses); of those, the one
+   whose three new triangles have the largest smallest angle. Moving it glues a ball
+   along one disk, so the topology is unchanged. A sample with none (on a blob with
+   fewer than four samples, say) stays out.
 
 The topology where ``U`` was not a manifold is that of the carved-and-regrown union, not
 necessarily the surface's: refinement (:mod:`isojax._refine`) checks it like any other.
@@ -38,8 +47,9 @@ import numpy as np
 
 __all__ = ["manifold_faces"]
 
-_MAX_CARVE = 64  # carving rounds (each removes tetrahedra; they stop far sooner)
-_GENTLE = 8  # of which the first remove only the smaller pieces at a failing vertex
+_GENTLE = 8  # rounds of gentle repairs at failing vertices (smaller pieces move)
+_EITHER = 8  # then rounds moving the smaller side at each, then the inside only
+_FLAT = 0.2  # an attaching tetrahedron's height over its face, at least this times its longest edge
 
 
 @numba.njit(cache=True, nogil=True)
@@ -219,13 +229,15 @@ def _vertex_ok(v, tets, nbr, vptr, vtet, inside):
     # (ii) outside connected, with the hull's exterior joining the hull tetrahedra
     root_o, size_o = _pieces(d, adj, ~mask)
     at_hull = np.zeros(d, np.bool_)
+    hull = False  # a hull vertex: the exterior is an outside piece of its own
     for a in range(d):
-        if not mask[a]:
-            for j in range(3):
-                if adj[a, j] == d:
+        for j in range(3):
+            if adj[a, j] == d:
+                hull = True
+                if not mask[a]:
                     at_hull[root_o[a]] = True
     inner_pieces = ((size_o > 0) & ~at_hull).sum()
-    if inner_pieces + (1 if at_hull.any() else 0) > 1:
+    if inner_pieces + (1 if hull else 0) > 1:
         return False
     # (iii) one inside run around every edge at v
     members, bounds = _rings(v, tets, vptr, vtet)
@@ -299,60 +311,61 @@ def _fix(v, tets, nbr, vptr, vtet, inside, removed, added):
 
 
 @numba.njit(cache=True, nogil=True)
-def _carve_and_grow(tets, nbr, vptr, vtet, inside, n, gentle):
+def _carve_and_grow(tets, nbr, vptr, vtet, inside, n):
     """Step 3 of the module notes, in place on ``inside``; returns tetrahedra moved."""
     m = tets.shape[0]
+    start = inside.copy()
     removed = np.zeros(m, np.bool_)
     added = np.zeros(m, np.bool_)
     bad = np.zeros(n, np.bool_)
     for v in range(n):
         if vptr[v + 1] > vptr[v] and not _vertex_ok(v, tets, nbr, vptr, vtet, inside):
             bad[v] = True
-    for it in range(_MAX_CARVE):
-        any_bad = False
-        before = removed | added
-        for v in range(n):
-            if not bad[v]:
-                continue
-            any_bad = True
-            if it < gentle:
+    it = 0
+    while bad.any():
+        snap = inside.copy()
+        for v in np.flatnonzero(bad):
+            lo, hi = vptr[v], vptr[v + 1]
+            if it < _GENTLE:
                 _fix(v, tets, nbr, vptr, vtet, inside, removed, added)
-            else:
-                for k in range(vptr[v], vptr[v + 1]):
-                    t = vtet[k]
-                    if inside[t]:
-                        inside[t] = 0
-                        removed[t] = True
-        if not any_bad:
-            break
-        check = np.zeros(n, np.bool_)
-        for t in np.flatnonzero((removed | added) & ~before):
+                continue
+            nin = 0
+            for k in range(lo, hi):
+                nin += inside[vtet[k]]
+            # after the gentle rounds: all of one side at v moves, the smaller side for a
+            # while, then always the inside (which only shrinks the union, so this ends)
+            fill = it < _GENTLE + _EITHER and 2 * nin > hi - lo
+            for k in range(lo, hi):
+                t = vtet[k]
+                if fill and not inside[t]:
+                    inside[t] = 1
+                    added[t] = True
+                elif not fill and inside[t]:
+                    inside[t] = 0
+                    removed[t] = True
+        it += 1
+        check = bad.copy()
+        for t in np.flatnonzero(inside != snap):
             for i in range(4):
                 check[tets[t, i]] = True
-        for v in range(n):
-            if bad[v]:
-                check[v] = True
         bad[:] = False
-        for v in range(n):
-            if check[v] and not _vertex_ok(v, tets, nbr, vptr, vtet, inside):
+        for v in np.flatnonzero(check):
+            if not _vertex_ok(v, tets, nbr, vptr, vtet, inside):
                 bad[v] = True
-    # grow back
-    cand = np.flatnonzero(removed & ~added)
-    back = 0
+    # grow back what was taken out of the union and is still out
+    cand = np.flatnonzero(removed & (start == 1) & (inside == 0))
     changed = True
     while changed:
         changed = False
-        for k in range(cand.size):
-            t = cand[k]
+        for t in cand:
             if inside[t]:
                 continue
             inside[t] = 1
             if _all_ok(t, tets, nbr, vptr, vtet, inside):
                 changed = True
-                back += 1
             else:
                 inside[t] = 0
-    return int((removed ^ added).sum()) - back
+    return int((inside != start).sum())
 
 
 @numba.njit(cache=True, nogil=True)
@@ -386,14 +399,22 @@ def _attach(pts, tets, nbr, vptr, vtet, inside, used):
             other = 0 if u < 0 else inside[u]
             if other == inside[t]:
                 continue  # that face is not on the boundary
+            f = np.empty(3, np.int64)
+            q = 0
+            for i in range(4):
+                if i != j:
+                    f[q] = tets[t, i]
+                    q += 1
+            # a flat tetrahedron would fold its three new faces over the old one's
+            # neighbours: its apex must stand clear of the face
+            e1, e2 = pts[f[1]] - pts[f[0]], pts[f[2]] - pts[f[0]]
+            nrm = np.cross(e1, e2)
+            height = abs(np.dot(nrm, pts[v] - pts[f[0]])) / max(np.sqrt(np.dot(nrm, nrm)), 1e-300)
+            longest = np.sqrt(max(np.dot(e1, e1), np.dot(e2, e2), np.dot(e2 - e1, e2 - e1)))
+            if height < _FLAT * longest:
+                continue
             inside[t] ^= 1
             if _all_ok(t, tets, nbr, vptr, vtet, inside):
-                f = np.empty(3, np.int64)
-                q = 0
-                for i in range(4):
-                    if i != j:
-                        f[q] = tets[t, i]
-                        q += 1
                 ang = min(
                     _min_angle(pts, v, f[0], f[1]),
                     min(_min_angle(pts, v, f[1], f[2]), _min_angle(pts, v, f[2], f[0])),
@@ -477,7 +498,7 @@ def manifold_faces(pts: np.ndarray, faces: np.ndarray):
     vptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(tets.ravel(), minlength=n), out=vptr[1:])
     inside = lab.astype(np.int8)
-    moved = _carve_and_grow(tets, nbr, vptr, vtet, inside, n, _GENTLE)
+    moved = _carve_and_grow(tets, nbr, vptr, vtet, inside, n)
     used = np.zeros(n, bool)
     out = _boundary(pts, tets, nbr, inside)
     used[out.ravel()] = True

@@ -471,7 +471,7 @@ def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
     """``fc`` with the mesh's faces replaced; a new face (not a restricted Delaunay facet)
     gets its own circumcentre as its ball (refinement's shape test then judges its angles)
     and no Voronoi edge."""
-    old = _find_rows(fc.faces, faces)
+    old = _find_rows(_first_smallest(fc.faces), _first_smallest(faces))
     is_new = old < 0
     xs = np.empty((faces.shape[0], 3))
     segs = np.empty((faces.shape[0], 6))
@@ -480,6 +480,12 @@ def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
     xs[is_new] = cc
     segs[is_new] = np.concatenate([cc, cc], axis=1)
     return fc._replace(faces=faces, crossings=xs, segments=segs, repaired=is_new)
+
+
+def _first_smallest(faces: np.ndarray) -> np.ndarray:
+    """Each face rotated (same winding) to start at its smallest vertex index."""
+    k = np.argmin(faces, axis=1)[:, None]
+    return np.take_along_axis(faces, (k + np.arange(3)) % 3, axis=1)
 
 
 def _find_rows(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
