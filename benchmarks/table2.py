@@ -5,7 +5,10 @@ and on the same trilinear isosurface:
 
 - ``MC``: scikit-image ``marching_cubes`` of the voxels at the level.
 - ``MPS``: ``isojax.poisson_disk`` (uniform, r = 0.008 normalised, maximal) then
-  ``isojax.restricted_delaunay``; sampling and meshing seconds reported apart.
+  ``isojax.restricted_delaunay(repair=False)``, the paper's plain construction; sampling
+  and meshing seconds reported apart.
+- ``MPS+repair``: the same with the library's default ``repair=True`` (the mesh made a
+  closed 2-manifold by moving Delaunay tetrahedra, samples in no triangle attached).
 - ``MPS+refine``: the same sample meshed with ``refine=True`` (refinement to the
   topological ball property, then to angles >= 26 deg); meshing seconds include it, and
   the points inserted and whether the mesh is certified are reported. Its total time is
@@ -171,10 +174,14 @@ def run_mc(vol, level, inside):
     return mesh, {"sampling_s": math.nan, "meshing_s": dt}
 
 
-def run_mps(key, vol, surf, inside, adaptive: bool, repeat: int, refine: bool = False):
+def run_mps(
+    key, vol, surf, inside, adaptive: bool, repeat: int, refine: bool = False, repair=False
+):
     """Best of ``repeat`` runs (keys folded from ``key``): the first run of a shape also
     JIT-compiles, which the best of two leaves out. ``refine``: meshing includes the
-    refinement to the topological ball property (one run: it is deterministic)."""
+    refinement to the topological ball property (one run: it is deterministic);
+    ``repair``: the repair to a closed 2-manifold (the library's default; off here, the
+    paper's plain construction, unless asked)."""
     best = None
     for i in range(repeat):
         k = jax.random.fold_in(key, i)
@@ -185,7 +192,9 @@ def run_mps(key, vol, surf, inside, adaptive: bool, repeat: int, refine: bool = 
         pd, info = isojax.poisson_disk(k, surf, radius=RADIUS, adaptive=field, lam=LAM)
         ts = time.perf_counter() - t0
         tm, mesh = timed(
-            lambda pd=pd: isojax.restricted_delaunay(pd, surf, inside=inside, refine=refine)
+            lambda pd=pd: isojax.restricted_delaunay(
+                pd, surf, inside=inside, refine=refine, repair=repair or refine
+            )
         )
         if best is None or ts + tm < best[1]["sampling_s"] + best[1]["meshing_s"]:
             extra = {"sampling_s": ts, "meshing_s": tm, "maximal": bool(info.maximal)}
@@ -375,6 +384,7 @@ def run_input(name, args, rows, notes):
 
     add("MC", *run_mc(vol, level, inside))
     add("MPS", *run_mps(key, vol, surf, inside, False, args.repeat))
+    add("MPS+repair", *run_mps(key, vol, surf, inside, False, args.repeat, repair=True))
     mps = done[-1]
     if args.refine:
         add("MPS+refine", *run_mps(key, vol, surf, inside, False, 1, refine=True))

@@ -311,16 +311,13 @@ def _fix(v, tets, nbr, vptr, vtet, inside, removed, added):
 
 
 @numba.njit(cache=True, nogil=True)
-def _carve_and_grow(tets, nbr, vptr, vtet, inside, n):
-    """Step 3 of the module notes, in place on ``inside``; returns tetrahedra moved."""
+def _carve_and_grow(tets, nbr, vptr, vtet, inside, bad):
+    """Step 3 of the module notes, in place on ``inside``, from the failing vertices
+    ``bad`` (also changed); returns tetrahedra moved."""
     m = tets.shape[0]
     start = inside.copy()
     removed = np.zeros(m, np.bool_)
     added = np.zeros(m, np.bool_)
-    bad = np.zeros(n, np.bool_)
-    for v in range(n):
-        if vptr[v + 1] > vptr[v] and not _vertex_ok(v, tets, nbr, vptr, vtet, inside):
-            bad[v] = True
     it = 0
     while bad.any():
         snap = inside.copy()
@@ -366,6 +363,61 @@ def _carve_and_grow(tets, nbr, vptr, vtet, inside, n):
             else:
                 inside[t] = 0
     return int((inside != start).sum())
+
+
+@numba.njit(cache=True, nogil=True)
+def _mesh_bad(faces, n):
+    """Per vertex, whether the faces at it fail to be one disk (an edge at it in other than
+    two faces, or their opposite edges not one cycle): the test of step 2 read off the
+    boundary faces, without the tetrahedra."""
+    cnt = np.zeros(n + 1, np.int64)
+    for f in range(faces.shape[0]):
+        for k in range(3):
+            cnt[faces[f, k] + 1] += 1
+    ptr = np.cumsum(cnt)
+    fill = ptr[:-1].copy()
+    opp = np.empty((ptr[-1], 2), np.int64)
+    for f in range(faces.shape[0]):
+        for k in range(3):
+            v = faces[f, k]
+            opp[fill[v], 0] = faces[f, (k + 1) % 3]
+            opp[fill[v], 1] = faces[f, (k + 2) % 3]
+            fill[v] += 1
+    bad = np.zeros(n, np.bool_)
+    for v in range(n):
+        lo, hi = ptr[v], ptr[v + 1]
+        k = hi - lo
+        if k == 0:
+            continue
+        ends = opp[lo:hi].ravel()
+        order = np.argsort(ends)
+        se = ends[order]
+        # every link vertex exactly twice
+        ok = True
+        for x in range(0, 2 * k, 2):
+            if se[x] != se[x + 1] or (x + 2 < 2 * k and se[x + 2] == se[x]):
+                ok = False
+                break
+        if not ok:
+            bad[v] = True
+            continue
+        # one cycle: walk from the first edge
+        seen = 1
+        cur_e, cur_w = 0, opp[lo, 1]
+        while True:
+            nxt = -1
+            for e in range(k):
+                if e != cur_e and (opp[lo + e, 0] == cur_w or opp[lo + e, 1] == cur_w):
+                    nxt = e
+                    break
+            if nxt == 0 or nxt < 0:
+                break
+            seen += 1
+            cur_w = opp[lo + nxt, 1] if opp[lo + nxt, 0] == cur_w else opp[lo + nxt, 0]
+            cur_e = nxt
+        if seen != k:
+            bad[v] = True
+    return bad
 
 
 @numba.njit(cache=True, nogil=True)
@@ -470,6 +522,12 @@ def manifold_faces(pts: np.ndarray, faces: np.ndarray):
     from scipy.spatial import Delaunay
 
     n = pts.shape[0]
+    faces = np.ascontiguousarray(faces, np.int64)
+    bad = _mesh_bad(faces, n)
+    used = np.zeros(n, bool)
+    used[faces.ravel()] = True
+    if not bad.any() and used.all():
+        return faces, 0, 0  # a closed 2-manifold through every sample already
     try:
         tri = Delaunay(pts)
     except Exception:  # noqa: BLE001 - qhull refuses flat or tiny sets
@@ -498,11 +556,16 @@ def manifold_faces(pts: np.ndarray, faces: np.ndarray):
     vptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(tets.ravel(), minlength=n), out=vptr[1:])
     inside = lab.astype(np.int8)
-    moved = _carve_and_grow(tets, nbr, vptr, vtet, inside, n)
+    moved = _carve_and_grow(tets, nbr, vptr, vtet, inside, bad)
     used = np.zeros(n, bool)
     out = _boundary(pts, tets, nbr, inside)
     used[out.ravel()] = True
-    attached = _attach(pts, tets, nbr, vptr, vtet, inside, used)
+    attached = 0
+    for _ in range(4):  # an attachment makes new boundary faces for the next sample
+        k = _attach(pts, tets, nbr, vptr, vtet, inside, used)
+        attached += k
+        if k == 0:
+            break
     if attached:
         out = _boundary(pts, tets, nbr, inside)
     return out, int(moved), int(attached)

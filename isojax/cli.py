@@ -12,7 +12,7 @@
                   [--seed S] [--spacing SX SY SZ] [--space ras|lps]
                   -o OUT.(npz|ply|xyz|vtp) [--quiet]
     isojax mesh   VOLUME [--level C] -r R [--adaptive [--lam L] [--grade G]] [--close]
-                  [--min-size N] [--refine]
+                  [--min-size N] [--refine] [--no-repair]
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ] [--space ras|lps]
                   -o OUT.(ply|obj|stl|off|vtk|vtp|vtu|msh|inp) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json] [-o OUT.json]
@@ -267,8 +267,15 @@ def _build_parser() -> argparse.ArgumentParser:
     pm.add_argument(
         "--refine",
         action="store_true",
-        help="experimental: insert surface points where the topological ball property "
-        "fails (fewer holes and non-manifold edges; not yet certified on noisy CT)",
+        help="insert surface points where the topological ball property fails, toward "
+        "marching cubes' topology (certifies smooth fields; not yet noisy CT)",
+    )
+    pm.add_argument(
+        "--no-repair",
+        dest="repair",
+        action="store_false",
+        help="the paper's plain restricted Delaunay mesh, without the default repair to a "
+        "closed 2-manifold (moved Delaunay tetrahedra) of a closed surface",
     )
     pm.add_argument(
         "-o",
@@ -605,7 +612,9 @@ def _cmd_mesh(args) -> int:
     pd, info = _poisson_disk(args, jax.random.key(args.seed), surf, r_world, adaptive)
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
-    mesh = isojax.restricted_delaunay(pd, surf, inside=inside, refine=args.refine)
+    mesh = isojax.restricted_delaunay(
+        pd, surf, inside=inside, refine=args.refine, repair=args.repair
+    )
     to_space(factors, mesh=mesh)
     write_mesh(args.output, mesh, space)  # complete or absent (isojax._atomic)
     md = mesh.metadata
@@ -629,9 +638,16 @@ def _cmd_mesh(args) -> int:
                if md["certified"] else f"NOT certified, violations left: {left}")
         )  # fmt: skip
     print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
+    if md.get("moved_tetrahedra") or md.get("attached"):
+        print(
+            f"repaired to a closed 2-manifold: {md['moved_tetrahedra']} Delaunay tetrahedra "
+            f"moved, {md['attached']} samples attached ({int(md['repaired'].sum())} faces)"
+        )
+    if md["isolated_vertices"]:
+        print(f"{md['isolated_vertices']} samples in no triangle (blobs below r: --refine)")
     holes = md["boundary_edges"] - md["box_boundary_edges"] + md["non_manifold_edges"]
-    if holes and not args.refine:
-        print("not a closed manifold: --refine inserts surface points where it is not")
+    if holes and not args.repair:
+        print("not a closed manifold: without --no-repair it is repaired to one")
     if md["box_boundary_edges"] and not args.close:
         print("the surface is cut by the volume's box; --close closes it there")
     return 0

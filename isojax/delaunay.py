@@ -39,8 +39,11 @@ has no feature size at the scale of ``r`` (features thinner than about ``r``; in
 noisy CT also near-pinches at saddles close to the level and sharp creases across
 voxel faces) inside tetrahedra can touch along an edge or at a vertex, and a
 sample's cell can hold no Voronoi vertex of the other side (the sample is then
-in no triangle); these are counted in ``mesh.metadata``, not hidden, and
-``refine=True`` removes them (:mod:`isojax._refine`).
+in no triangle); these are counted in ``mesh.metadata``, not hidden. By default
+(``repair=True``) a closed surface's mesh is then made a closed 2-manifold by moving
+Delaunay tetrahedra across it, and such samples are attached (:mod:`isojax._manifold`);
+``refine=True`` also inserts surface points toward the surface's topology
+(:mod:`isojax._refine`).
 
 Adaptive samplings use a per-sample reach ``rho_a``: the largest radius among
 the samples within ``2 r_a``. Where the radius field changes faster than that,

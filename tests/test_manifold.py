@@ -59,9 +59,11 @@ def test_vertex_test_equals_the_boundary_oracle(seed):
     for p in (0.2, 0.5, 0.8):
         inside = (rng.random(len(tets)) < p).astype(np.int8)
         faces = M._boundary(pts, tets, nbr, inside)
+        mesh_bad = M._mesh_bad(faces, len(pts))  # the same test read off the faces
         for v in range(len(pts)):
             ok = M._vertex_ok(v, tets, nbr, vptr, vtet, inside)
             assert ok == _oracle(v, faces), (seed, p, v)
+            assert ok == (not mesh_bad[v]), (seed, p, v)
             if not ok:
                 lo, hi = vptr[v], vptr[v + 1]
                 members, bounds = M._rings(v, tets, vptr, vtet)
