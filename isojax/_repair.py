@@ -232,7 +232,9 @@ def repair_edges(pts, faces, cells, sign, reach, passes: int = 3):
                 edge_count[k] = edge_count.get(k, 0) + dv
             moved += len(flip)
             touched.update(ring.ravel().tolist())
-        faces = np.concatenate([faces[~insub], np.array(list(current.values()), np.int64).reshape(-1, 3)])
+        faces = np.concatenate(
+            [faces[~insub], np.array(list(current.values()), np.int64).reshape(-1, 3)]
+        )
     return faces, moved
 
 

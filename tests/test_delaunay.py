@@ -82,7 +82,8 @@ def test_sphere_guarantees_and_orientation(key):
 )
 def test_closed_surfaces_euler(key, vol, r, euler):
     pd, surf = _mps(key, vol, r)
-    mesh = restricted_delaunay(pd, surf, refine=False, repair=False)  # the paper's theorem: plain RDT
+    # the paper's theorem: the plain restricted Delaunay mesh
+    mesh = restricted_delaunay(pd, surf, refine=False, repair=False)
     _check_guarantees(mesh, pd)
     _closed_manifold(mesh, euler)
     # valence 5-7 for nearly every vertex
@@ -422,8 +423,11 @@ def _assert_closed_manifold(mesh, pts):
     assert np.all(fans[np.unique(f)] == 1)
     assert mesh.is_watertight and mesh.is_winding_consistent
     tet = Delaunay(pts).simplices
-    tf = {tuple(sorted(x)) for t in tet.tolist() for x in ((t[0], t[1], t[2]), (t[0], t[1], t[3]),
-                                                           (t[0], t[2], t[3]), (t[1], t[2], t[3]))}
+    tf = {
+        tuple(sorted(x))
+        for t in tet.tolist()
+        for x in ((t[0], t[1], t[2]), (t[0], t[1], t[3]), (t[0], t[2], t[3]), (t[1], t[2], t[3]))
+    }
     assert {tuple(sorted(x)) for x in f.tolist()} <= tf
 
 

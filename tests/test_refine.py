@@ -273,7 +273,9 @@ def test_bare_blob_gets_points_on_both_sides_of_its_thin_axis():
     x = np.arange(n, dtype=np.float64)
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
     big = 10.0 - np.sqrt((X - 14) ** 2 + (Y - 20) ** 2 + (Z - 20) ** 2) / 0.93  # steep
-    blob = 1.0 - np.sqrt(((X - 31.02) / 0.1) ** 2 + ((Y - 20.05) / 0.6) ** 2 + ((Z - 20.03) / 0.6) ** 2)
+    blob = 1.0 - np.sqrt(
+        ((X - 31.02) / 0.1) ** 2 + ((Y - 20.05) / 0.6) ** 2 + ((Z - 20.03) / 0.6) ** 2
+    )
     vol = isojax.Volume(-np.maximum(big, blob).astype(np.float32), spacing=1.0 / (n - 1))
     surf = isojax.isosurface(vol, 0.0)
     cells = _Cells(surf)
