@@ -384,8 +384,12 @@ def run_input(name, args, rows, notes):
 
     add("MC", *run_mc(vol, level, inside))
     add("MPS", *run_mps(key, vol, surf, inside, False, args.repeat))
+    mps = done[-1]  # the paper's construction: its targets and the speed against CGAL
     add("MPS+repair", *run_mps(key, vol, surf, inside, False, args.repeat, repair=True))
-    mps = done[-1]
+    notes.append(
+        f"{name}: MPS+repair (the default) meshing {done[-1]['meshing_s']:.3g} s against "
+        f"{mps['meshing_s']:.3g} s plain; watertight {done[-1]['watertight']}"
+    )
     if args.refine:
         add("MPS+refine", *run_mps(key, vol, surf, inside, False, 1, refine=True))
         ref_row = done[-1]
