@@ -482,7 +482,10 @@ def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
     cc = _repair._circumcentres(pts[faces[is_new]])
     xs[is_new] = cc
     segs[is_new] = np.concatenate([cc, cc], axis=1)
-    return fc._replace(faces=faces, crossings=xs, segments=segs, repaired=is_new)
+    repaired = is_new.copy()
+    if fc.repaired is not None:  # a face made by an earlier repair stays one
+        repaired[~is_new] = fc.repaired[old[~is_new]]
+    return fc._replace(faces=faces, crossings=xs, segments=segs, repaired=repaired)
 
 
 def _first_smallest(faces: np.ndarray) -> np.ndarray:

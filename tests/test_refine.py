@@ -394,6 +394,9 @@ def test_headsq_closed_exact(key):
     md = mesh.metadata
     assert _tbp(md) <= sum(md["violations"][k] for k in _refine.KINDS)
     assert md["probe_components"] == mc_topology(vol, level)[0]
+    # every face not made by a repair has its surface ball's centre on the surface
+    assert md["repaired"].any() and not md["repaired"].all()
+    assert _Cells(surf).residual(md["crossings"][~md["repaired"]]).max() < 1e-6
 
 
 def test_attach_isolated_splits_a_delaunay_face():
