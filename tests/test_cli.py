@@ -236,7 +236,8 @@ def test_mesh_repair_default_and_no_repair(tmp_path, capsys):
         e = np.sort(mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         mult = np.unique(e, axis=0, return_counts=True)[1]
         assert np.all(mult == 2) != bool(flags)
-    assert "repaired to a closed 2-manifold" in seen[False] and "non-manifold edges 0" in seen[False]
+    assert "repaired to a closed 2-manifold" in seen[False]
+    assert "non-manifold edges 0" in seen[False]
     assert "not a closed manifold" in seen[True]
 
 
