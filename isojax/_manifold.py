@@ -149,43 +149,6 @@ def _rings(v, tets, vptr, vtet):
 
 
 @numba.njit(cache=True, nogil=True)
-def _runs_ok(d, adj, inside_local, members, bounds):
-    """Every edge at the vertex has one run of inside tetrahedra around it."""
-    ring = np.zeros(d, np.bool_)
-    comp = np.arange(d)
-    for g in range(bounds.size - 1):
-        for x in range(bounds[g], bounds[g + 1]):
-            a = members[x]
-            if inside_local[a]:
-                ring[a] = True
-                comp[a] = a
-        root = -1
-        for x in range(bounds[g], bounds[g + 1]):
-            a = members[x]
-            if not ring[a]:
-                continue
-            for j in range(3):
-                b = adj[a, j]
-                if 0 <= b < d and ring[b]:
-                    ra, rb = _find(comp, a), _find(comp, b)
-                    if ra != rb:
-                        comp[ra] = rb
-        ok = True
-        for x in range(bounds[g], bounds[g + 1]):
-            a = members[x]
-            if ring[a]:
-                r = _find(comp, a)
-                if root >= 0 and r != root:
-                    ok = False
-                root = r
-        for x in range(bounds[g], bounds[g + 1]):
-            ring[members[x]] = False
-        if not ok:
-            return False
-    return True
-
-
-@numba.njit(cache=True, nogil=True)
 def _pieces(d, adj, mask):
     """Connected pieces of the masked local tetrahedra: root per tetrahedron (-1 if not
     masked) and each root's size."""
@@ -206,6 +169,21 @@ def _pieces(d, adj, mask):
             root[a] = _find(comp, a)
             size[root[a]] += 1
     return root, size
+
+
+@numba.njit(cache=True, nogil=True)
+def _runs_ok(d, adj, inside_local, members, bounds):
+    """Every edge at the vertex has one run of inside tetrahedra around it."""
+    ring = np.zeros(d, np.bool_)
+    for g in range(bounds.size - 1):
+        for x in range(bounds[g], bounds[g + 1]):
+            ring[members[x]] = inside_local[members[x]]
+        _, size = _pieces(d, adj, ring)
+        for x in range(bounds[g], bounds[g + 1]):
+            ring[members[x]] = False
+        if (size > 0).sum() > 1:
+            return False
+    return True
 
 
 @numba.njit(cache=True, nogil=True)

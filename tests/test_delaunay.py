@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import Delaunay, cKDTree
-from test_refine import DATA, random_field
+from test_refine import headsq_closed, random_field
 
 import isojax
 from isojax import _rdt
@@ -458,14 +458,7 @@ def test_repair_makes_ct_meshes_closed_manifolds():
     vertices (negative control); the default mesh is a closed 2-manifold of Delaunay
     faces that trimesh calls watertight, with the samples of no triangle attached, and
     it changes only faces near the plain mesh's defects."""
-    nrrd = pytest.importorskip("nrrd")
-    path = DATA / "headsq.nrrd"
-    if not path.exists():
-        pytest.skip(f"no CT data at {path}")
-    v, hdr = nrrd.read(str(path))
-    sp = np.abs(np.diag(np.asarray(hdr["space directions"], float)))
-    vol = isojax.close_surface(isojax.Volume(v, spacing=sp), 500.5, inside="above", width=2)
-    surf = isojax.isosurface(vol, 500.5)
+    _, surf = headsq_closed()
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
     plain = restricted_delaunay(pd, surf, repair=False)
     pts = np.asarray(pd.points)

@@ -377,16 +377,22 @@ def test_remove_small_parts():
 # ----------------------------------------------------------------------------- real CT
 
 
-def test_headsq_closed_exact(key):
+def headsq_closed(level=500.5):
+    """headsq closed at the volume's box (two voxels of outside), its surface at ``level``
+    (off the integer lattice by default, DESIGN §7); skips without the data."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "headsq.nrrd"
     if not path.exists():
         pytest.skip(f"no CT data at {path}")
     v, hdr = nrrd.read(str(path))
     sp = np.abs(np.diag(np.asarray(hdr["space directions"], float)))
-    level = 500.5  # off the integer lattice (DESIGN §7)
     vol = isojax.close_surface(isojax.Volume(v, spacing=sp), level, inside="above", width=2)
-    surf = isojax.isosurface(vol, level)
+    return vol, isojax.isosurface(vol, level)
+
+
+def test_headsq_closed_exact(key):
+    level = 500.5
+    vol, surf = headsq_closed(level)
     pd, _ = isojax.poisson_disk(key, surf, radius=0.012)
     plain = isojax.restricted_delaunay(pd, surf, inside="above", refine=False, repair=False)
     assert not exact(plain, vol, level)  # the gap of issue 14
