@@ -644,7 +644,8 @@ def _cmd_mesh(args) -> int:
             f"moved, {md['attached']} samples attached ({int(md['repaired'].sum())} faces)"
         )
     if md["isolated_vertices"]:
-        print(f"{md['isolated_vertices']} samples in no triangle (blobs below r: --refine)")
+        k = md["isolated_vertices"]
+        print(f"{k} sample{'s' * (k != 1)} in no triangle (blobs below r: --refine)")
     holes = md["boundary_edges"] - md["box_boundary_edges"] + md["non_manifold_edges"]
     if holes and not args.repair:
         print("not a closed manifold: without --no-repair it is repaired to one")
