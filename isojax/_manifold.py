@@ -123,6 +123,17 @@ def _local(v, tets, nbr, vptr, vtet):
 
 
 @numba.njit(cache=True, nogil=True)
+def _at_hull(d, adj):
+    """Which local tetrahedra have a face (holding the vertex) on the hull."""
+    out = np.zeros(d, np.bool_)
+    for a in range(d):
+        for j in range(3):
+            if adj[a, j] == d:
+                out[a] = True
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _rings(v, tets, vptr, vtet):
     """The tetrahedra around each edge ``(v, w)``: local indices grouped by ``w``
     (``members[bounds[g]:bounds[g + 1]]``)."""
@@ -206,16 +217,13 @@ def _vertex_ok(v, tets, nbr, vptr, vtet, inside):
         return False
     # (ii) outside connected, with the hull's exterior joining the hull tetrahedra
     root_o, size_o = _pieces(d, adj, ~mask)
-    at_hull = np.zeros(d, np.bool_)
-    hull = False  # a hull vertex: the exterior is an outside piece of its own
+    hull = _at_hull(d, adj)  # at a hull vertex the exterior is an outside piece of its own
+    joined = np.zeros(d, np.bool_)  # outside pieces that reach the exterior
     for a in range(d):
-        for j in range(3):
-            if adj[a, j] == d:
-                hull = True
-                if not mask[a]:
-                    at_hull[root_o[a]] = True
-    inner_pieces = ((size_o > 0) & ~at_hull).sum()
-    if inner_pieces + (1 if hull else 0) > 1:
+        if hull[a] and not mask[a]:
+            joined[root_o[a]] = True
+    inner_pieces = ((size_o > 0) & ~joined).sum()
+    if inner_pieces + (1 if hull.any() else 0) > 1:
         return False
     # (iii) one inside run around every edge at v
     members, bounds = _rings(v, tets, vptr, vtet)
@@ -253,11 +261,7 @@ def _fix(v, tets, nbr, vptr, vtet, inside, removed, added):
     # one inside piece but several outside ones (inside wraps around v): the outside
     # pieces not reaching the hull, all but the largest, come in
     out_mask = ~mask
-    hull = np.zeros(d, np.bool_)
-    for a in range(d):
-        for j in range(3):
-            if adj[a, j] == d:
-                hull[a] = True
+    hull = _at_hull(d, adj)
     root_o, size_o = _pieces(d, adj, out_mask)
     if (size_o > 0).sum() > 1:
         keep = np.zeros(d, np.bool_)  # roots kept outside: the largest and the hull's
@@ -482,13 +486,23 @@ def _boundary(pts, tets, nbr, inside):
     return out[:k]
 
 
-def _rows(x: np.ndarray, n: int) -> np.ndarray:
-    """Each row of vertex indices (< ``n``) as one comparable value, in any order."""
-    x = np.sort(x, axis=1)
-    if n < 1 << 21:  # three indices fit in 63 bits
-        return (x[:, 0] * n + x[:, 1]) * n + x[:, 2]
-    x = np.ascontiguousarray(x, np.int64)
-    return x.view(np.dtype((np.void, 8 * x.shape[1]))).ravel()
+def find_rows(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Index in ``table`` of each of ``rows`` (rows of 3 vertex indices, compared in
+    order; the first of equal rows), or -1."""
+    if table.shape[0] == 0:
+        return np.full(rows.shape[0], -1, np.int64)
+    table = np.ascontiguousarray(table, np.int64)
+    rows = np.ascontiguousarray(rows, np.int64)
+    n = int(max(table.max(), rows.max(initial=0))) + 1
+    if n < 1 << 21:  # three indices fit in 63 bits: sort integers
+        t = (table[:, 0] * n + table[:, 1]) * n + table[:, 2]
+        r = (rows[:, 0] * n + rows[:, 1]) * n + rows[:, 2]
+    else:
+        key = np.dtype((np.void, 8 * 3))
+        t, r = table.view(key).ravel(), rows.view(key).ravel()
+    order = np.argsort(t, kind="stable")
+    at = np.minimum(np.searchsorted(t[order], r), t.size - 1)
+    return np.where(t[order][at] == r, order[at], -1)
 
 
 def manifold_faces(pts: np.ndarray, faces: np.ndarray):
@@ -514,14 +528,11 @@ def manifold_faces(pts: np.ndarray, faces: np.ndarray):
     nbr = np.ascontiguousarray(tri.neighbors, np.int64)
     m = tets.shape[0]
     opp = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
-    tf = _rows(tets[:, opp].reshape(-1, 3), n)
-    mf = _rows(faces, n)
-    order = np.argsort(tf, kind="stable")
-    at = np.minimum(np.searchsorted(tf[order], mf), tf.size - 1)
-    if not np.all(tf[order][at] == mf):
+    at = find_rows(np.sort(tets[:, opp].reshape(-1, 3), axis=1), np.sort(faces, axis=1))
+    if np.any(at < 0):
         return None  # a mesh face that is not a Delaunay face
     wall = np.zeros((m, 4), bool)
-    t, i = np.divmod(order[at], 4)
+    t, i = np.divmod(at, 4)
     wall[t, i] = True
     # the same face seen from the tetrahedron on its other side
     u = nbr[t, i]

@@ -474,7 +474,7 @@ def _with_faces(fc: Facets, faces: np.ndarray, pts: np.ndarray) -> Facets:
     """``fc`` with the mesh's faces replaced; a new face (not a restricted Delaunay facet)
     gets its own circumcentre as its ball (refinement's shape test then judges its angles)
     and no Voronoi edge."""
-    old = _find_rows(_first_smallest(fc.faces), _first_smallest(faces))
+    old = _manifold.find_rows(_first_smallest(fc.faces), _first_smallest(faces))
     is_new = old < 0
     xs = np.empty((faces.shape[0], 3))
     segs = np.empty((faces.shape[0], 6))
@@ -492,18 +492,6 @@ def _first_smallest(faces: np.ndarray) -> np.ndarray:
     """Each face rotated (same winding) to start at its smallest vertex index."""
     k = np.argmin(faces, axis=1)[:, None]
     return np.take_along_axis(faces, (k + np.arange(3)) % 3, axis=1)
-
-
-def _find_rows(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Index in ``table`` of each of ``rows`` (integer rows, compared in order), or -1."""
-    if table.shape[0] == 0:
-        return np.full(rows.shape[0], -1, np.int64)
-    key = np.dtype((np.void, table.dtype.itemsize * table.shape[1]))
-    t = np.ascontiguousarray(table).view(key).ravel()
-    r = np.ascontiguousarray(rows, table.dtype).view(key).ravel()
-    order = np.argsort(t, kind="stable")
-    at = np.minimum(np.searchsorted(t[order], r), t.size - 1)
-    return np.where(t[order][at] == r, order[at], -1)
 
 
 def _topology(faces: np.ndarray, n: int, pts: np.ndarray, near_box) -> dict:
