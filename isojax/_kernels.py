@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._aot import kernel
 from ._streams import Stream, stream, unit
 
 ROW = 16
@@ -222,6 +223,7 @@ def _rows_for_chart(corners, origin, size, a, regions, tiles, weights):
     return rows, weight, jnp.where(ok, area, 0.0)
 
 
+@kernel
 @functools.partial(jax.jit, static_argnames=("regions", "tiles", "weights"))
 def cell_regions(corners, origin, size, level, valid, *, regions, tiles, weights):
     """Region rows for a batch of cells.
@@ -302,6 +304,7 @@ def _density_values(density, point):
     return jnp.asarray(jax.vmap(density)(p), jnp.float32).reshape(point[0].shape)
 
 
+@kernel
 @functools.partial(jax.jit, static_argnames=("batch",))
 def draw_uniforms(seeds, start_lo, start_hi, *, batch):
     """The 5 uniforms (slot, coin, xi, eta, u) of proposals ``start .. start + batch - 1``.
@@ -318,6 +321,7 @@ def draw_uniforms(seeds, start_lo, start_hi, *, batch):
     return (slot, *(unit(stream(seeds, k, lo, start_hi)) for k in uniforms))
 
 
+@kernel
 @functools.partial(jax.jit, static_argnames=("log2_slots",))
 def pick_regions(prob, alias, slot_bits, coin, *, log2_slots):
     """Walker alias choice: slot from the top bits, then the slot's own item or its alias."""
@@ -325,6 +329,7 @@ def pick_regions(prob, alias, slot_bits, coin, *, log2_slots):
     return jnp.where(coin < prob[slot], slot, alias[slot])
 
 
+@kernel
 @jax.jit
 def gather_rows(cols, region):
     """The 16 row entries of each proposal's region (region < 0: row 0)."""
@@ -332,6 +337,7 @@ def gather_rows(cols, region):
     return tuple(c[r] for c in cols)
 
 
+@kernel
 @functools.partial(jax.jit, static_argnames=("weights", "density", "normals"))
 def evaluate_batch(row, region, xi, eta, u, *, weights, density=None, normals=True):
     """Evaluate proposals (region < 0: no proposal).
@@ -371,6 +377,7 @@ def lemire_threshold(n: int) -> int:
     return (1 << 32) % int(n)
 
 
+@kernel
 @jax.jit
 def box_rows(vals, size, count, reject_below, slot_bits, coin, thresholds, bounds):
     """Face proposals on a list of equal-size trilinear boxes, without a region table.
@@ -417,6 +424,7 @@ def box_rows(vals, size, count, reject_below, slot_bits, coin, thresholds, bound
     return cols, jnp.where(ok, box, -1)
 
 
+@kernel
 @functools.partial(jax.jit, static_argnames=("batch",))
 def draw_given(seeds, start_lo, *, batch):
     """Uniforms (xi, eta, u) for stratified proposals ``start .. start + batch - 1``."""

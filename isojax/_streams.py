@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._aot import kernel
+
 __all__ = [
     "Stream",
     "Salt",
@@ -121,6 +123,7 @@ def unit(bits):
     return (bits >> jnp.uint32(8)).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
+@kernel
 @jax.jit
 def seeds_from_key(key) -> jax.Array:
     """Seed words drawn from a JAX key (one threefry call, one dispatch)."""

@@ -64,7 +64,6 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
-from scipy.spatial import cKDTree
 
 from . import _frame
 from . import _kernels as K
@@ -72,7 +71,6 @@ from . import _pipeline as pipe
 from ._gapfill import LANES, Fragments, box_darts, split, trilinear
 from ._grid import GridPacking
 from ._info import Fractions
-from ._kdpack import TreePacking
 from ._streams import Salt, derive, seeds_from_key
 from ._validate import check_key, check_lam, check_radius, check_surface, ram_bytes
 from .sampling import DEFAULT_REGIONS, TableOptions, table_for
@@ -371,6 +369,8 @@ def _packing(r_w, lam, host: _HostCells, fixed):
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         if GridPacking.fits(r_w, lo, hi, lam):
             return GridPacking(r_w, _EPS, lo, hi, lam)
+    from ._kdpack import TreePacking  # scipy.spatial: 0.4 s to import, rarely needed
+
     return TreePacking(r_w, lam, _EPS)
 
 
@@ -604,6 +604,8 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         got += pts.shape[0]
     x = np.concatenate(pts_l)[:n]
     reg = np.concatenate(reg_l)[:n]
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(_frame.from_world(_frame.of(surf), pd.points))  # x is in the aligned frame
     d, j = tree.query(x, k=1, workers=-1)
     if pd.field is None:
