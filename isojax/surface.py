@@ -32,6 +32,7 @@ from .volume import Volume
 __all__ = ["Isosurface", "isosurface", "EmptySurfaceError"]
 
 _SLAB_CELLS = 1 << 22  # cells per numpy slab when scanning a volume
+_COMPILED_SCAN = 1 << 23  # voxels from which the scan is compiled (isojax._scan)
 
 
 class EmptySurfaceError(ValueError):
@@ -128,6 +129,10 @@ def _has_value(values: np.ndarray, c: np.float32) -> bool:
 def _scan(values: np.ndarray, c: np.float32) -> np.ndarray:
     """Flat indices of the cells whose corner range contains c (not all equal to it)."""
     nx, ny, nz = values.shape
+    if nx * ny * nz >= _COMPILED_SCAN and type(values) is np.ndarray and values.dtype.isnative:
+        from ._scan import scan_cells  # numba: its import and start pay off only here
+
+        return scan_cells(values, c)
     found = []
     for i0, i1 in _slabs(nx, ny, nz):
         block = np.asarray(values[i0 : i1 + 1], dtype=np.float32)

@@ -47,6 +47,36 @@ def test_slabs_do_not_change_the_table(monkeypatch):
     np.testing.assert_array_equal(np.asarray(a.corners), np.asarray(b.corners))
 
 
+@pytest.mark.parametrize("dtype", [np.int16, np.uint8, np.float32, np.float64])
+@pytest.mark.parametrize("layout", ["C", "F", "strided"])
+def test_compiled_scan_equals_numpy_and_brute_force(monkeypatch, dtype, layout):
+    from isojax import surface
+
+    rng = np.random.default_rng(1)
+    vals = rng.integers(0, 4, size=(23, 19, 17)).astype(dtype)  # many corners at c = 2
+    vals[3:7, 2:6, 4:9] = 2  # cells with every corner at c: excluded
+    if layout == "F":
+        vals = np.asfortranarray(vals)
+    elif layout == "strided":
+        vals = np.asarray(np.repeat(vals, 2, axis=1)[:, ::2])
+    c = np.float32(2)
+    ref = _brute_force_cells(vals, c)
+    monkeypatch.setattr(surface, "_COMPILED_SCAN", 1 << 62)
+    numpy_scan = surface._scan(vals, c)
+    monkeypatch.setattr(surface, "_COMPILED_SCAN", 0)
+    compiled = surface._scan(vals, c)
+    np.testing.assert_array_equal(numpy_scan, ref)
+    np.testing.assert_array_equal(compiled, ref)
+    # the input tests both parts of the rule: cells equal to c, and cells touching it
+    flat = _brute_force_cells(vals, c + np.float32(0.5))
+    assert 0 < ref.size < vals.size and not np.array_equal(ref, flat)
+    corners = [vals[dx : 22 + dx, dy : 18 + dy, dz : 16 + dz] for dx in (0, 1)
+               for dy in (0, 1) for dz in (0, 1)]  # fmt: skip
+    lo, hi = np.minimum.reduce(corners), np.maximum.reduce(corners)
+    equal = np.flatnonzero(((lo == 2) & (hi == 2)).ravel())
+    assert equal.size and not np.isin(equal, compiled).any()
+
+
 def test_traced_table_matches_eager():
     vol = isojax.examples.sphere(20)
     eager = isojax.isosurface(vol, 0.05, capacity=4000)
