@@ -13,8 +13,11 @@ as it is.
 The file's name hashes everything the executable depends on: the kernel's name, its
 static arguments, the shapes, dtypes and weak types of the others and their tree,
 the source of every module of the package, the jax and jaxlib versions, the device,
-the CPU model and ``XLA_FLAGS``. A file that cannot be read or loaded is compiled
-again, and a call the loaded executable refuses (a type it was not compiled for) goes
+the CPU model and ``XLA_FLAGS``. An executable is written only if its loaded copy
+gives the same bits as the fresh one on the call's own arguments; otherwise a
+``.jit`` marker sends later processes to the jitted function (and JAX's cache). A
+file that cannot be read or loaded is compiled again, and a call the loaded
+executable refuses (a type it was not compiled for) goes
 to the jitted function. The folder is the user's own, like JAX's cache, which also
 loads serialised executables.
 """
@@ -117,6 +120,9 @@ class kernel:  # noqa: N801 (a decorator, named like one)
         fp = _fingerprint()
         digest = hashlib.sha256(f"{self._name}\0{key!r}\0{fp}".encode()).hexdigest()
         path = folder / f"{self._name}-{fp[:12]}-{digest[:20]}.bin"
+        refused = path.with_suffix(".jit")  # its copy failed the check: the jitted path
+        if refused.exists():
+            return None
         try:
             payload, in_tree, out_tree = pickle.loads(path.read_bytes())
             return se.deserialize_and_load(payload, in_tree, out_tree)
@@ -129,13 +135,13 @@ class kernel:  # noqa: N801 (a decorator, named like one)
         try:  # written only if the loaded copy gives the same bits on these arguments
             data = pickle.dumps(se.serialize(compiled))
             again = se.deserialize_and_load(*pickle.loads(data))
-            if _same(compiled(*args), again(*args)):
-                folder.mkdir(parents=True, exist_ok=True)
-                _prune(folder, fp[:12])
-                fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(data)
-                os.replace(tmp, path)
+            ok = _same(compiled(*args), again(*args))
+            folder.mkdir(parents=True, exist_ok=True)
+            _prune(folder, fp[:12])
+            fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data if ok else b"")
+            os.replace(tmp, path if ok else refused)
         except Exception:  # noqa: BLE001 (not serialisable, or an unwritable disk: time only)
             pass
         return compiled
@@ -149,7 +155,7 @@ def _prune(folder: Path, current: str) -> None:
     if folder in _PRUNED:
         return
     _PRUNED.add(folder)
-    for f in folder.glob("*.bin"):
+    for f in [*folder.glob("*.bin"), *folder.glob("*.jit")]:
         if f.stem.rsplit("-", 2)[-2:-1] != [current]:
             f.unlink(missing_ok=True)
 

@@ -100,3 +100,14 @@ def test_without_a_cache_folder_or_with_a_callable_static_it_is_the_jitted_path(
     apply = jax.jit(lambda x, *, f: f(x), static_argnames=("f",))
     np.testing.assert_array_equal(_aot.kernel(apply)(x, f=jnp.cos), jnp.cos(x))
     assert not list(tmp_path.glob("*.bin"))
+
+
+def test_a_copy_that_differs_is_refused_for_good(folder, monkeypatch):
+    x = jnp.arange(6.0)
+    monkeypatch.setattr(_aot, "_same", lambda a, b: False)
+    out = _aot.kernel(_toy)(x, 1.0, k=2)  # the fresh executable's result, no file
+    np.testing.assert_array_equal(out[0], _toy(x, 1.0, k=2)[0])
+    assert not list(folder.glob("*.bin")) and len(list(folder.glob("_toy-*.jit"))) == 1
+    # a new process takes the jitted path without compiling again
+    monkeypatch.setattr(_aot, "_fresh", lambda lowered: pytest.fail("compiled again"))
+    np.testing.assert_array_equal(_aot.kernel(_toy)(x, 1.0, k=2)[0], out[0])
