@@ -416,14 +416,20 @@ def _min_angle(p, a, b, c):
 
 @numba.njit(cache=True, nogil=True)
 def _attach(pts, tets, nbr, vptr, vtet, inside, used):
-    """Step 4 of the module notes, in place; returns the number of samples attached."""
+    """Step 4 of the module notes, in place; returns the number of samples attached.
+
+    The candidates of a sample are tried in decreasing smallest new angle (ties in
+    ``vtet`` order), and the first that passes the test at its four vertices is taken:
+    the best one, with no test of the others.
+    """
     n = vptr.size - 1
     done = 0
     for v in range(n):
         if used[v] or vptr[v + 1] == vptr[v]:
             continue
-        best_t, best_a = -1, -1.0
-        for k in range(vptr[v], vptr[v + 1]):
+        lo, hi = vptr[v], vptr[v + 1]
+        angle = np.full(hi - lo, -1.0)
+        for k in range(lo, hi):
             t = vtet[k]
             j = 0
             for i in range(4):
@@ -447,20 +453,21 @@ def _attach(pts, tets, nbr, vptr, vtet, inside, used):
             longest = np.sqrt(max(np.dot(e1, e1), np.dot(e2, e2), np.dot(e2 - e1, e2 - e1)))
             if height < _FLAT * longest:
                 continue
+            angle[k - lo] = min(
+                _min_angle(pts, v, f[0], f[1]),
+                min(_min_angle(pts, v, f[1], f[2]), _min_angle(pts, v, f[2], f[0])),
+            )
+        for a in np.argsort(-angle, kind="mergesort"):
+            if angle[a] < 0.0:
+                break
+            t = vtet[lo + a]
             inside[t] ^= 1
             if _all_ok(t, tets, nbr, vptr, vtet, inside):
-                ang = min(
-                    _min_angle(pts, v, f[0], f[1]),
-                    min(_min_angle(pts, v, f[1], f[2]), _min_angle(pts, v, f[2], f[0])),
-                )
-                if ang > best_a:
-                    best_t, best_a = t, ang
+                for i in range(4):
+                    used[tets[t, i]] = True
+                done += 1
+                break
             inside[t] ^= 1
-        if best_t >= 0:
-            inside[best_t] ^= 1
-            for i in range(4):
-                used[tets[best_t, i]] = True
-            done += 1
     return done
 
 
