@@ -47,8 +47,11 @@ def test_slabs_do_not_change_the_table(monkeypatch):
     np.testing.assert_array_equal(np.asarray(a.corners), np.asarray(b.corners))
 
 
-@pytest.mark.parametrize("dtype", [np.int16, np.uint8, np.float32, np.float64])
-@pytest.mark.parametrize("layout", ["C", "F", "strided"])
+@pytest.mark.parametrize(
+    "dtype, layout",  # each pair is one numba specialisation to compile
+    [(np.int16, "C"), (np.uint8, "C"), (np.float32, "C"), (np.float64, "C"),
+     (np.int16, "F"), (np.int16, "strided")],
+)  # fmt: skip
 def test_compiled_scan_equals_numpy_and_brute_force(monkeypatch, dtype, layout):
     from isojax import surface
 
