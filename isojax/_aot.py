@@ -99,6 +99,8 @@ class kernel:  # noqa: N801 (a decorator, named like one)
         if folder is None or jax.device_count() != 1 or not _static_ok(tuple(static.values())):
             return self._jitted(*args, **static)
         leaves, tree = jax.tree.flatten(args)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return self._jitted(*args, **static)  # inside a user's jit, grad or vmap
         try:
             avals = tuple(jax.typeof(x) for x in leaves)
         except TypeError:

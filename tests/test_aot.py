@@ -111,3 +111,16 @@ def test_a_copy_that_differs_is_refused_for_good(folder, monkeypatch):
     # a new process takes the jitted path without compiling again
     monkeypatch.setattr(_aot, "_fresh", lambda lowered: pytest.fail("compiled again"))
     np.testing.assert_array_equal(_aot.kernel(_toy)(x, 1.0, k=2)[0], out[0])
+
+
+def test_inside_a_trace_it_is_the_jitted_path(folder, monkeypatch):
+    monkeypatch.setattr(_aot, "_fresh", lambda lowered: pytest.fail("compiled for a tracer"))
+    k = _aot.kernel(_toy)
+    x = jnp.arange(5.0)
+    traced = jax.jit(lambda x: k(x, 1.0, k=2)[0])(x)
+    grads = jax.grad(lambda x: jnp.sum(k(x, 1.0, k=2)[0]))(x)
+    np.testing.assert_array_equal(traced, _toy(x, 1.0, k=2)[0])
+    np.testing.assert_allclose(grads, 2 * jnp.cos(x), rtol=1e-6)
+    batched = jax.vmap(lambda x: k(x, 1.0, k=2)[1])(jnp.stack([x, x]))
+    np.testing.assert_allclose(batched, [10.0, 10.0])
+    assert not list(folder.glob("*"))
