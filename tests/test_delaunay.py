@@ -352,12 +352,18 @@ def test_mesh_is_the_boundary_of_the_inside_delaunay_tetrahedra(key):
     assert np.any(mult != 2)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    seed=st.integers(0, 10_000),
-    sigma=st.floats(1.5, 3.0),
-    radius=st.sampled_from([0.03, 0.045, 0.06]),
-)
+def _random_fields(test):
+    """Six smooth 24^3 random fields (seed, sigma) and radii, for the hypothesis tests."""
+    return settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])(
+        given(
+            seed=st.integers(0, 10_000),
+            sigma=st.floats(1.5, 3.0),
+            radius=st.sampled_from([0.03, 0.045, 0.06]),
+        )(test)
+    )
+
+
+@_random_fields
 def test_plain_mesh_is_a_closed_oriented_cycle(seed, sigma, radius):
     """On any smooth random field, the plain mesh has no boundary edge, every edge has an
     even number of triangles and is traversed equally often each way (the boundary of a
@@ -431,12 +437,7 @@ def _assert_closed_manifold(mesh, pts):
     assert {tuple(sorted(x)) for x in f.tolist()} <= tf
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    seed=st.integers(0, 10_000),
-    sigma=st.floats(1.5, 3.0),
-    radius=st.sampled_from([0.03, 0.045, 0.06]),
-)
+@_random_fields
 def test_default_mesh_is_a_closed_manifold(seed, sigma, radius):
     """On any smooth random field, the default mesh (repaired) is a closed, oriented
     2-manifold whose faces are Delaunay faces, no sample left out that the plain mesh
