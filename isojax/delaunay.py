@@ -45,14 +45,18 @@ Delaunay tetrahedra across it, and such samples are attached (:mod:`isojax._mani
 ``refine=True`` also inserts surface points toward the surface's topology
 (:mod:`isojax._refine`).
 
-Adaptive samplings use a per-sample reach ``rho_a``: the largest radius among
-the samples within ``2 r_a``. Where the radius field changes faster than that,
-facets can be missed, which shows up as boundary edges.
+Adaptive samplings use a per-sample reach ``rho_a`` in place of ``r`` (:func:`_reach`):
+a facet's crossing ``x`` is covered under the adaptive rule by some disk, larger than
+``a``'s own or centred where the field is larger, so ``rho_a`` is the largest of
+``r(q)`` over the samples within ``2 r(q)`` of ``a`` and of the field over the cells
+within its own value of ``a`` (at most the distance from the cell to its nearest sample). (The largest radius within ``2 r_a`` alone missed
+facets, and AMPS meshes had holes.)
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
 from typing import NamedTuple
 
@@ -152,15 +156,48 @@ def _neighbours(pts: np.ndarray, reach: np.ndarray, uniform: bool):
     return ptr, nbr.astype(np.int64)
 
 
-def _reach(pd: PoissonDisk) -> tuple[np.ndarray, bool]:
-    """Per-sample bound on the distance from a surface point to its nearest sample."""
+def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarray, bool]:
+    """Per-sample bound on the radius of a surface Delaunay ball with that sample on it.
+
+    A facet's crossing ``x`` is at distance ``d`` from its vertices ``a`` and no sample is
+    nearer. Two bounds hold, and ``rho_a`` is the smaller:
+
+    - maximality under the adaptive rule gives a sample ``q`` with ``|x - q| <
+      max(r(x), r(q))``: so ``d < r(q)`` with ``|a - q| < 2 r(q)``, or ``d < r(x)``,
+      which is at most the field's largest corner value ``f_c`` on the cell ``c`` that
+      holds ``x``;
+    - ``d`` is at most ``u_c``, the farthest any point of ``c`` can be from its nearest
+      sample (the distance from ``c``'s centre to it plus half ``c``'s diagonal).
+
+    Since ``c`` lies within ``d`` of ``a``, ``rho_a`` is the larger of ``r(q)`` over the
+    samples ``q`` within ``2 r(q)`` and ``b_c = min(f_c, u_c)`` over the cells within
+    ``b_c``, capped by ``u_c`` over the cells within ``u_c`` (``pts``: the samples in
+    the cells' frame).
+    """
     radii = np.asarray(pd.radii, np.float64)
     if not pd.adaptive and np.all(radii == radii[0]):
         return np.full(radii.shape, radii[0] * _REACH), True
-    tree = cKDTree(pd.points)
-    lists = tree.query_ball_point(pd.points, 2.0 * radii, workers=-1)
-    rho = np.fromiter((radii[x].max() for x in lists), np.float64, radii.size)
-    return rho * _REACH, False
+    tree = cKDTree(pts)
+    rho = radii.copy()
+    _scatter_max(rho, tree.query_ball_point(pts, 2.0 * radii, workers=-1), radii)
+    valid = K.to_numpy(surf.valid).astype(bool)
+    org = K.to_numpy(surf.origin)[valid].astype(np.float64)
+    size = K.to_numpy(surf.size)[valid].astype(np.float64)
+    centre, half = org + 0.5 * size, 0.5 * np.linalg.norm(size, axis=1)
+    far = tree.query(centre, workers=-1)[0] + half  # u_c
+    cap = np.zeros_like(rho)
+    _scatter_max(cap, tree.query_ball_point(centre, far + half, workers=-1), far)
+    if pd.field is not None:
+        bound = np.minimum(pd.field[valid].max(axis=1), far)
+        _scatter_max(rho, tree.query_ball_point(centre, bound + half, workers=-1), bound)
+    return np.minimum(rho, cap) * _REACH, False
+
+
+def _scatter_max(out: np.ndarray, lists, vals: np.ndarray) -> None:
+    """``out[j] = max(out[j], vals[i])`` for every ``j`` in ``lists[i]``."""
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
+    flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
+    np.maximum.at(out, flat, np.repeat(vals, counts))
 
 
 def restricted_delaunay(
@@ -263,7 +300,7 @@ def restricted_delaunay(
             f"{int(off.sum())} of {n} samples are not on this isosurface (first: sample {i} at "
             f"{pts[i].tolist()}); mesh a PoissonDisk made from the same surface"
         )
-    rho, uniform = _reach(pd)
+    rho, uniform = _reach(pd, pts, surf)
     sides = _R.open_sides(cells.keys, cells.vals, cells.dims)
     margin = float(rho.max()) + float(cells.h.max())
 

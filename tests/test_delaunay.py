@@ -8,10 +8,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import Delaunay, cKDTree
-from test_refine import headsq_closed, random_field
+from test_refine import DATA, _reach_within_2r, headsq_closed, random_field
 
 import isojax
-from isojax import _rdt
+from isojax import _rdt, delaunay
 from isojax.delaunay import _Cells, close_surface, inside_of, restricted_delaunay
 
 Q_30_30_120 = 3.0 / (3.0 + 2.0 * np.sqrt(3.0))  # Q1 = Q2 of the 30-30-120 triangle
@@ -256,6 +256,30 @@ def test_adaptive_mesh(key):
     _closed_manifold(mesh, 2)
     ang = np.degrees(mesh.face_angles)
     assert ang.min() >= 20
+
+
+@pytest.mark.skipif(not (DATA / "meshes" / "Botijo.obj").exists(), reason="no shared data")
+def test_adaptive_reach_bounds_every_surface_delaunay_ball():
+    """Under the adaptive rule a facet's surface Delaunay ball can be larger than every
+    radius within ``2 r_a`` (a larger disk covers its centre from farther away, or the
+    field is larger there). The reach bounds it at each of the facet's vertices: checked
+    on every facet found with the largest reach everywhere. Negative control: the
+    earlier reach (the largest radius within ``2 r_a``) is exceeded."""
+    from isojax.sdf import mesh_sdf
+
+    vol = mesh_sdf(DATA / "meshes" / "Botijo.obj", 96)
+    surf = isojax.isosurface(vol, 0.0)
+    field = isojax.curvature_radius(vol, surf, 0.012, 8.0, grade=0.15)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, 0.012, adaptive=field, lam=8.0)
+    pts = np.asarray(pd.points, np.float64)  # no scanner frame: the cells' frame
+    rho, uniform = delaunay._reach(pd, pts, surf)
+    assert not uniform
+    fc = delaunay._triangulate(
+        pts, np.full(len(pd), rho.max()), False, _Cells(surf), delaunay._sign("below")
+    )
+    ball = np.linalg.norm(fc.crossings - pts[fc.faces[:, 0]], axis=1)[:, None]
+    assert np.all(ball <= rho[fc.faces])
+    assert np.any(ball > _reach_within_2r(pd, pts, surf)[0][fc.faces])
 
 
 def test_kernel_finds_crossings_exactly():

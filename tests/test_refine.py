@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 import isojax
-from isojax import _refine, _repair
+from isojax import _refine, _repair, delaunay
 from isojax.delaunay import Facets, _Cells
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -241,11 +241,21 @@ def test_smooth_closed_surface_needs_no_insertion(key):
     assert np.array_equal(mesh.faces, isojax.restricted_delaunay(pd, surf, refine=False).faces)
 
 
+def _reach_within_2r(pd, pts, surf):
+    """The earlier adaptive reach: the largest radius among the samples within ``2 r_a``."""
+    radii = np.asarray(pd.radii, np.float64)
+    lists = cKDTree(pts).query_ball_point(pts, 2.0 * radii)
+    return np.array([radii[x].max() for x in lists]) * delaunay._REACH, False
+
+
 @pytest.mark.skipif(not (DATA / "meshes" / "Botijo.obj").exists(), reason="no shared data")
-def test_adaptive_mesh_closes_with_refinement():
-    """AMPS (curvature radii, lam = 8) of a distance field: the plain mesh has holes,
-    the refined one is exact (closed, oriented, marching cubes' topology) with its
-    angles >= 25 deg. Negative control: refinement off fails the same checks."""
+def test_adaptive_mesh_is_exact(monkeypatch):
+    """AMPS (curvature radii, lam = 8) of a distance field: the plain construction is
+    already exact (closed, oriented, marching cubes' topology) with its angles >= 25 deg,
+    and refinement certifies it. The reach bounds every surface Delaunay ball (a facet's
+    crossing is covered by a larger disk, or lies where the field is larger).
+    Negative control: the earlier reach (the largest radius among the samples within
+    ``2 r_a``) misses facets whose ball is larger than that, and the mesh has holes."""
     from isojax.sdf import mesh_sdf
 
     vol = mesh_sdf(DATA / "meshes" / "Botijo.obj", 96)
@@ -254,11 +264,15 @@ def test_adaptive_mesh_closes_with_refinement():
     for seed in range(2):
         pd, _ = isojax.poisson_disk(jax.random.key(seed), surf, 0.012, adaptive=field, lam=8.0)
         assert pd.radii.max() > 3 * pd.radii.min()  # really adaptive
-        plain = isojax.restricted_delaunay(pd, surf, inside="below")
-        assert not exact(plain, vol, 0.0)
+        plain = isojax.restricted_delaunay(pd, surf, inside="below", repair=False)
+        assert exact(plain, vol, 0.0) and min_angle(plain) >= 25.0
         mesh = isojax.restricted_delaunay(pd, surf, inside="below", refine=True)
         assert mesh.metadata["certified"] and exact(mesh, vol, 0.0)
         assert min_angle(mesh) >= 25.0
+        with monkeypatch.context() as m:
+            m.setattr(delaunay, "_reach", _reach_within_2r)
+            holed = isojax.restricted_delaunay(pd, surf, inside="below")
+        assert holed.metadata["boundary_edges"] > 0 and not exact(holed, vol, 0.0)
 
 
 def test_bare_blob_gets_points_on_both_sides_of_its_thin_axis():
