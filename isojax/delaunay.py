@@ -46,11 +46,10 @@ Delaunay tetrahedra across it, and such samples are attached (:mod:`isojax._mani
 (:mod:`isojax._refine`).
 
 Adaptive samplings use a per-sample reach ``rho_a`` in place of ``r`` (:func:`_reach`):
-a facet's crossing ``x`` is covered under the adaptive rule by some disk, larger than
-``a``'s own or centred where the field is larger, so ``rho_a`` is the largest of
-``r(q)`` over the samples within ``2 r(q)`` of ``a`` and of the field over the cells
-within its own value of ``a`` (at most the distance from the cell to its nearest sample). (The largest radius within ``2 r_a`` alone missed
-facets, and AMPS meshes had holes.)
+a bound on every surface Delaunay ball through ``a``, from the disks that can cover its
+centre (a larger one from farther away, or the field larger there) and from the
+distance of each cell's points to their nearest sample. (The largest radius within
+``2 r_a`` alone missed facets, and AMPS meshes had holes.)
 """
 
 from __future__ import annotations
