@@ -77,6 +77,7 @@ __all__ = ["restricted_delaunay", "close_surface", "inside_of"]
 _CAP = 12  # facets per sample written before a retry with more room
 _CHUNK = 1 << 17  # samples per kernel call (bounds the output buffers)
 _TIE = 1e-10  # relative tolerance that declares four samples cocircular
+_K_NEAR = 6  # samples per cell queried at once for the adaptive reach
 _REACH = 1.0 + 1e-6  # margin on r: the covering test leaves distances <= r (1 - 1e-9)
 _ON_SURFACE = 1e-3  # |F - c| allowed for a sample, relative to its cell's value range
 _INSIDE = ("below", "above")
@@ -183,12 +184,31 @@ def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarr
     org = K.to_numpy(surf.origin)[valid].astype(np.float64)
     size = K.to_numpy(surf.size)[valid].astype(np.float64)
     centre, half = org + 0.5 * size, 0.5 * np.linalg.norm(size, axis=1)
-    far = tree.query(centre, workers=-1)[0] + half  # u_c
+    # per cell: its k nearest samples, and all samples within u_c + half its diagonal
+    k = min(_K_NEAR, pts.shape[0])
+    dist, near = tree.query(centre, k=k, workers=-1)
+    dist, near = dist.reshape(-1, k), near.reshape(-1, k)
+    far = dist[:, 0] + half  # u_c
+    reach = far + half
+    more = dist[:, -1] <= reach  # these may have more than k samples within reach
+    hit = (dist <= reach[:, None]) & ~more[:, None]
+    rows, col = np.nonzero(hit)
+    cols = near[rows, col]
+    if more.any():
+        idx = np.flatnonzero(more)
+        lists = tree.query_ball_point(centre[idx], reach[idx], workers=-1)
+        counts = np.fromiter(map(len, lists), np.int64, idx.size)
+        rows = np.concatenate([rows, np.repeat(idx, counts)])
+        cols = np.concatenate(
+            [cols, np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))]
+        )
     cap = np.zeros_like(rho)
-    _scatter_max(cap, tree.query_ball_point(centre, far + half, workers=-1), far)
+    np.maximum.at(cap, cols, far[rows])
     if pd.field is not None:
         bound = np.minimum(pd.field[valid].max(axis=1), far)
-        _scatter_max(rho, tree.query_ball_point(centre, bound + half, workers=-1), bound)
+        d = np.linalg.norm(pts[cols] - centre[rows], axis=1)
+        ok = d <= bound[rows] + half[rows]
+        np.maximum.at(rho, cols[ok], bound[rows[ok]])
     return np.minimum(rho, cap) * _REACH, False
 
 
