@@ -158,24 +158,37 @@ def _graded(rad, lin, vol, grade):
     for every pair of 26-neighbours in the set (d in the normalised unit): the largest
     such field below ``rad`` (a shortest-path problem; Gauss-Seidel sweeps, forward and
     backward, in numba, until nothing changes)."""
-    shape = np.asarray(vol.values.shape)
+    shape = np.asarray(vol.values.shape, np.int64)
     sp = np.asarray(vol.spacing, np.float64) / vol.scale
-    ijk = np.stack(np.unravel_index(lin, tuple(shape)), axis=1)
-    src, dst, step = [], [], []
-    for d in itertools.product((-1, 0, 1), repeat=3):
-        if d == (0, 0, 0):
-            continue
-        q = ijk + np.asarray(d)
-        inb = np.all((q >= 0) & (q < shape), axis=1)
-        ql = np.ravel_multi_index(tuple(np.clip(q, 0, shape - 1).T), tuple(shape))
-        j = np.minimum(np.searchsorted(lin, ql), lin.size - 1)
-        hit = inb & (lin[j] == ql)
-        src.append(np.flatnonzero(hit))
-        dst.append(j[hit])
-        step.append(np.full(int(hit.sum()), grade * float(np.linalg.norm(np.asarray(d) * sp))))
-    src, dst, step = np.concatenate(src), np.concatenate(dst), np.concatenate(step)
-    order = np.argsort(src, kind="stable")
-    return _relax(np.array(rad, np.float64), src[order], dst[order], step[order])
+    offsets = np.array([d for d in itertools.product((-1, 0, 1), repeat=3) if any(d)], np.int64)
+    steps = grade * np.linalg.norm(offsets * sp, axis=1)
+    src, dst, step = _neighbour_pairs(np.asarray(lin, np.int64), shape, offsets, steps)
+    return _relax(np.array(rad, np.float64), src, dst, step)
+
+
+@numba.njit(cache=True, nogil=True)
+def _neighbour_pairs(lin, shape, offsets, steps):
+    """Pairs ``(i, j)`` of grid vertices in ``lin`` (sorted linear indices) that are
+    26-neighbours, ordered by ``i``, with the step of their offset."""
+    n, m = lin.size, offsets.shape[0]
+    src = np.empty(n * m, np.int64)
+    dst = np.empty(n * m, np.int64)
+    step = np.empty(n * m)
+    k = 0
+    for i in range(n):
+        x = lin[i] // (shape[1] * shape[2])
+        y = (lin[i] // shape[2]) % shape[1]
+        z = lin[i] % shape[2]
+        for o in range(m):
+            qx, qy, qz = x + offsets[o, 0], y + offsets[o, 1], z + offsets[o, 2]
+            if qx < 0 or qy < 0 or qz < 0 or qx >= shape[0] or qy >= shape[1] or qz >= shape[2]:
+                continue
+            q = (qx * shape[1] + qy) * shape[2] + qz
+            j = np.searchsorted(lin, q)
+            if j < n and lin[j] == q:
+                src[k], dst[k], step[k] = i, j, steps[o]
+                k += 1
+    return src[:k], dst[:k], step[:k]
 
 
 @numba.njit(cache=True, nogil=True)
