@@ -77,28 +77,66 @@ def _vertex_curvature(vol, surf: Isosurface):
         raise ValueError("the surface table does not belong to this volume (cells outside it)")
     lin = np.ravel_multi_index(ijk.T, values.shape)
     uniq, inv = np.unique(lin, return_inverse=True)
-    p = np.stack(np.unravel_index(uniq, values.shape), axis=1)
-
-    def at(d):
-        q = np.clip(p + np.asarray(d), 0, shape - 1)
-        return values[q[:, 0], q[:, 1], q[:, 2]].astype(np.float64)
-
-    f0 = at((0, 0, 0))
-    e = np.eye(3, dtype=np.int64)
-    g = np.stack([(at(e[a]) - at(-e[a])) / (2 * sp[a]) for a in range(3)], axis=1)
-    h = np.empty((p.shape[0], 3, 3))
-    for a in range(3):
-        h[:, a, a] = (at(e[a]) - 2 * f0 + at(-e[a])) / sp[a] ** 2
-        for b in range(a + 1, 3):
-            v = at(e[a] + e[b]) - at(e[a] - e[b]) - at(e[b] - e[a]) + at(-e[a] - e[b])
-            h[:, a, b] = h[:, b, a] = v / (4 * sp[a] * sp[b])
-    gn = np.linalg.norm(g, axis=1)
-    ok = gn > 0
-    n = np.where(ok[:, None], g / np.where(ok, gn, 1.0)[:, None], 0.0)
-    proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
-    s = proj @ h @ proj
-    kappa = np.where(ok, np.abs(np.linalg.eigvalsh(s)).max(axis=1) / np.where(ok, gn, 1.0), 0.0)
+    values = values.view(np.ndarray)  # a memmap or other subclass: the same buffer
+    if not values.dtype.isnative or values.dtype.kind not in "iuf":
+        values = values.astype(np.float64)  # numba reads native ints and floats
+    kappa, ok = _curvature_at(values, uniq, sp)
     return kappa, ok, inv, uniq
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _curvature_at(values, lin, sp):
+    """``kappa``, ``ok`` at grid vertices ``lin``: central differences, clamped at the
+    border; the largest |eigenvalue| of ``P H P / |g|`` (its eigenvalues are 0 and two
+    whose sum ``t`` and sum of squares ``f`` are its trace and squared norm, so the
+    largest is ``(|t| + sqrt(2 f - t^2)) / 2``)."""
+    nx, ny, nz = values.shape
+    hi = (nx - 1, ny - 1, nz - 1)
+    kappa = np.zeros(lin.size)
+    ok = np.zeros(lin.size, np.bool_)
+    for m in numba.prange(lin.size):
+        p = (lin[m] // (ny * nz), (lin[m] // nz) % ny, lin[m] % nz)
+        f = np.empty((3, 3, 3))  # the 3^3 stencil around p, clamped at the border
+        for a in range(3):
+            for b in range(3):
+                for c in range(3):
+                    i = min(max(p[0] + a - 1, 0), hi[0])
+                    j = min(max(p[1] + b - 1, 0), hi[1])
+                    k = min(max(p[2] + c - 1, 0), hi[2])
+                    f[a, b, c] = values[i, j, k]
+        g = np.empty(3)
+        h = np.empty((3, 3))
+        for a in range(3):
+            e = np.zeros(3, np.int64)
+            e[a] = 1
+            fp = f[1 + e[0], 1 + e[1], 1 + e[2]]
+            fm = f[1 - e[0], 1 - e[1], 1 - e[2]]
+            g[a] = (fp - fm) / (2 * sp[a])
+            h[a, a] = (fp - 2 * f[1, 1, 1] + fm) / sp[a] ** 2
+            for b in range(a + 1, 3):
+                u = np.ones(3, np.int64)
+                u[a] += 1
+                u[b] += 1
+                w = np.ones(3, np.int64)
+                w[a] -= 1
+                w[b] -= 1
+                pp = f[u[0], u[1], u[2]]
+                mm = f[w[0], w[1], w[2]]
+                u[b] -= 2
+                w[b] += 2
+                pm = f[u[0], u[1], u[2]]
+                mp = f[w[0], w[1], w[2]]
+                h[a, b] = h[b, a] = (pp - pm - mp + mm) / (4 * sp[a] * sp[b])
+        gn = np.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2)
+        if gn > 0:
+            n = g / gn
+            proj = np.eye(3) - np.outer(n, n)
+            q = proj @ h @ proj
+            t = q[0, 0] + q[1, 1] + q[2, 2]
+            fro = (q * q).sum()
+            kappa[m] = 0.5 * (abs(t) + np.sqrt(max(0.0, 2.0 * fro - t * t))) / gn
+            ok[m] = True
+    return kappa, ok
 
 
 def curvature_radius(
@@ -169,8 +207,11 @@ def _graded(rad, lin, vol, grade):
 @numba.njit(cache=True, nogil=True)
 def _neighbour_pairs(lin, shape, offsets, steps):
     """Pairs ``(i, j)`` of grid vertices in ``lin`` (sorted linear indices) that are
-    26-neighbours, ordered by ``i``, with the step of their offset."""
+    26-neighbours, ordered by ``i`` then offset, with the step of their offset. For one
+    offset the neighbour's index grows with ``i``: one forward pointer per offset."""
     n, m = lin.size, offsets.shape[0]
+    delta = (offsets[:, 0] * shape[1] + offsets[:, 1]) * shape[2] + offsets[:, 2]
+    at = np.zeros(m, np.int64)
     src = np.empty(n * m, np.int64)
     dst = np.empty(n * m, np.int64)
     step = np.empty(n * m)
@@ -180,13 +221,14 @@ def _neighbour_pairs(lin, shape, offsets, steps):
         y = (lin[i] // shape[2]) % shape[1]
         z = lin[i] % shape[2]
         for o in range(m):
+            q = lin[i] + delta[o]
+            while at[o] < n and lin[at[o]] < q:
+                at[o] += 1
             qx, qy, qz = x + offsets[o, 0], y + offsets[o, 1], z + offsets[o, 2]
             if qx < 0 or qy < 0 or qz < 0 or qx >= shape[0] or qy >= shape[1] or qz >= shape[2]:
                 continue
-            q = (qx * shape[1] + qy) * shape[2] + qz
-            j = np.searchsorted(lin, q)
-            if j < n and lin[j] == q:
-                src[k], dst[k], step[k] = i, j, steps[o]
+            if at[o] < n and lin[at[o]] == q:
+                src[k], dst[k], step[k] = i, at[o], steps[o]
                 k += 1
     return src[:k], dst[:k], step[:k]
 

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.ndimage as ndi
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import stats
@@ -573,6 +574,70 @@ def test_vertex_curvature_of_sphere():
     dist = np.linalg.norm(corner, axis=1)
     np.testing.assert_allclose(kappa[inv], 1.0 / dist, rtol=0.02)
     assert ok.all()
+
+
+def _curvature_numpy(values, lin, sp):
+    """The curvature formula in plain numpy (central differences clamped at the border,
+    eigenvalues of P H P / |g| by LAPACK): the compiled kernel's oracle."""
+    shape = np.array(values.shape)
+    p = np.stack(np.unravel_index(lin, values.shape), axis=1)
+
+    def at(d):
+        q = np.clip(p + np.asarray(d), 0, shape - 1)
+        return values[q[:, 0], q[:, 1], q[:, 2]].astype(np.float64)
+
+    f0, e = at((0, 0, 0)), np.eye(3, dtype=np.int64)
+    g = np.stack([(at(e[a]) - at(-e[a])) / (2 * sp[a]) for a in range(3)], axis=1)
+    h = np.empty((p.shape[0], 3, 3))
+    for a in range(3):
+        h[:, a, a] = (at(e[a]) - 2 * f0 + at(-e[a])) / sp[a] ** 2
+        for b in range(a + 1, 3):
+            v = at(e[a] + e[b]) - at(e[a] - e[b]) - at(e[b] - e[a]) + at(-e[a] - e[b])
+            h[:, a, b] = h[:, b, a] = v / (4 * sp[a] * sp[b])
+    gn = np.linalg.norm(g, axis=1)
+    n = g / np.where(gn > 0, gn, 1.0)[:, None]
+    proj = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
+    eig = np.abs(np.linalg.eigvalsh(proj @ h @ proj)).max(axis=1)
+    return np.where(gn > 0, eig / np.where(gn > 0, gn, 1.0), 0.0), gn > 0
+
+
+def test_vertex_curvature_compiled_equals_numpy(tmp_path):
+    """The compiled curvature kernel equals the numpy formula (LAPACK eigenvalues) on a
+    CT-like integer volume with anisotropic spacing and a surface at the border, for every
+    layout a volume comes in: big-endian, Fortran order, a memmap, a strided view.
+    Negative control: reflecting instead of clamping at the border differs there."""
+    rng = np.random.default_rng(3)
+    f = ndi.gaussian_filter(rng.normal(size=(20, 18, 16)), 2.0)
+    ct = np.round(1000 * f / f.std()).astype(np.int16)
+    sp = (0.7, 1.1, 2.5)
+    mm = np.lib.format.open_memmap(tmp_path / "v.npy", mode="w+", dtype=ct.dtype, shape=ct.shape)
+    mm[:] = ct
+    layouts = [ct, ct.astype(">i2"), np.asfortranarray(ct), mm]
+    want = None
+    for values in layouts:
+        vol = isojax.Volume(values, spacing=sp)
+        surf = isojax.isosurface(vol, 100.5)
+        kappa, ok, _, lin = sizing._vertex_curvature(vol, surf)
+        if want is None:
+            want, want_ok = _curvature_numpy(ct, lin, np.asarray(sp))
+            ijk = np.stack(np.unravel_index(lin, ct.shape), 1)
+            border = np.any((ijk == 0) | (ijk == np.array(ct.shape) - 1), axis=1)
+            assert border.any()  # the clamp is exercised
+        np.testing.assert_allclose(kappa, want, rtol=1e-9, atol=1e-12)
+        assert np.array_equal(ok, want_ok)
+    wide = np.zeros((20, 36, 16), np.int16)
+    wide[:, ::2] = ct  # a strided view
+    surf = isojax.isosurface(isojax.Volume(wide[:, ::2], spacing=sp), 100.5)
+    np.testing.assert_allclose(
+        sizing._vertex_curvature(isojax.Volume(wide[:, ::2], spacing=sp), surf)[0], want,
+        rtol=1e-9, atol=1e-12,
+    )  # fmt: skip
+    # negative control: reflecting instead of clamping at the border changes only there
+    pad = np.pad(ct, 1, mode="reflect")
+    lin_pad = np.ravel_multi_index(tuple(np.stack(np.unravel_index(lin, ct.shape)) + 1), pad.shape)
+    other = _curvature_numpy(pad, lin_pad, np.asarray(sp))[0]
+    assert np.allclose(other[~border], want[~border])
+    assert not np.allclose(other[border], want[border], rtol=1e-9, atol=1e-12)
 
 
 def test_curvature_radius_field():
