@@ -626,12 +626,10 @@ def test_vertex_curvature_compiled_equals_numpy(tmp_path):
         np.testing.assert_allclose(kappa, want, rtol=1e-9, atol=1e-12)
         assert np.array_equal(ok, want_ok)
     wide = np.zeros((20, 36, 16), np.int16)
-    wide[:, ::2] = ct  # a strided view
-    surf = isojax.isosurface(isojax.Volume(wide[:, ::2], spacing=sp), 100.5)
-    np.testing.assert_allclose(
-        sizing._vertex_curvature(isojax.Volume(wide[:, ::2], spacing=sp), surf)[0], want,
-        rtol=1e-9, atol=1e-12,
-    )  # fmt: skip
+    wide[:, ::2] = ct
+    vol = isojax.Volume(wide[:, ::2], spacing=sp)  # a strided view
+    kappa = sizing._vertex_curvature(vol, isojax.isosurface(vol, 100.5))[0]
+    np.testing.assert_allclose(kappa, want, rtol=1e-9, atol=1e-12)
     # negative control: reflecting instead of clamping at the border changes only there
     pad = np.pad(ct, 1, mode="reflect")
     lin_pad = np.ravel_multi_index(tuple(np.stack(np.unravel_index(lin, ct.shape)) + 1), pad.shape)
