@@ -68,7 +68,7 @@ from . import _kernels as K
 from . import _refine as _R
 from ._rdt import facets as _facets
 from ._validate import check_inside, check_surface, ram_bytes
-from .poisson import PoissonDisk
+from .poisson import PoissonDisk, _host_cells
 from .surface import Isosurface, border_inside
 from .volume import Volume
 
@@ -179,11 +179,10 @@ def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarr
         return np.full(radii.shape, radii[0] * _REACH), True
     tree = cKDTree(pts)
     rho = radii.copy()
-    _scatter_max(rho, tree.query_ball_point(pts, 2.0 * radii, workers=-1), radii)
-    valid = K.to_numpy(surf.valid).astype(bool)
-    org = K.to_numpy(surf.origin)[valid].astype(np.float64)
-    size = K.to_numpy(surf.size)[valid].astype(np.float64)
-    centre, half = org + 0.5 * size, 0.5 * np.linalg.norm(size, axis=1)
+    counts, flat = _flatten(tree.query_ball_point(pts, 2.0 * radii, workers=-1))
+    np.maximum.at(rho, flat, np.repeat(radii, counts))
+    host = _host_cells(surf)  # the valid cells, as the sampler copied them
+    centre, half = host.org + 0.5 * host.size, 0.5 * np.linalg.norm(host.size, axis=1)
     # per cell: its k nearest samples, and all samples within u_c + half its diagonal
     k = min(_K_NEAR, pts.shape[0])
     dist, near = tree.query(centre, k=k, workers=-1)
@@ -196,27 +195,23 @@ def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarr
     cols = near[rows, col]
     if more.any():
         idx = np.flatnonzero(more)
-        lists = tree.query_ball_point(centre[idx], reach[idx], workers=-1)
-        counts = np.fromiter(map(len, lists), np.int64, idx.size)
+        counts, flat = _flatten(tree.query_ball_point(centre[idx], reach[idx], workers=-1))
         rows = np.concatenate([rows, np.repeat(idx, counts)])
-        cols = np.concatenate(
-            [cols, np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))]
-        )
+        cols = np.concatenate([cols, flat])
     cap = np.zeros_like(rho)
     np.maximum.at(cap, cols, far[rows])
     if pd.field is not None:
-        bound = np.minimum(pd.field[valid].max(axis=1), far)
+        bound = np.minimum(pd.field[host.index].max(axis=1), far)
         d = np.linalg.norm(pts[cols] - centre[rows], axis=1)
         ok = d <= bound[rows] + half[rows]
         np.maximum.at(rho, cols[ok], bound[rows[ok]])
     return np.minimum(rho, cap) * _REACH, False
 
 
-def _scatter_max(out: np.ndarray, lists, vals: np.ndarray) -> None:
-    """``out[j] = max(out[j], vals[i])`` for every ``j`` in ``lists[i]``."""
+def _flatten(lists) -> tuple[np.ndarray, np.ndarray]:
+    """The lengths of ``lists`` and their items in one array (k-d tree ball queries)."""
     counts = np.fromiter(map(len, lists), np.int64, len(lists))
-    flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
-    np.maximum.at(out, flat, np.repeat(vals, counts))
+    return counts, np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
 
 
 def restricted_delaunay(

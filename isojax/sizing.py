@@ -91,42 +91,34 @@ def _curvature_at(values, lin, sp):
     whose sum ``t`` and sum of squares ``f`` are its trace and squared norm, so the
     largest is ``(|t| + sqrt(2 f - t^2)) / 2``)."""
     nx, ny, nz = values.shape
-    hi = (nx - 1, ny - 1, nz - 1)
     kappa = np.zeros(lin.size)
     ok = np.zeros(lin.size, np.bool_)
     for m in numba.prange(lin.size):
-        p = (lin[m] // (ny * nz), (lin[m] // nz) % ny, lin[m] % nz)
-        f = np.empty((3, 3, 3))  # the 3^3 stencil around p, clamped at the border
+        x, y, z = lin[m] // (ny * nz), (lin[m] // nz) % ny, lin[m] % nz
+        # the stencil's rows, columns and layers (-1, 0, +1), clamped at the border
+        i = (max(x - 1, 0), x, min(x + 1, nx - 1))
+        j = (max(y - 1, 0), y, min(y + 1, ny - 1))
+        k = (max(z - 1, 0), z, min(z + 1, nz - 1))
+        f = np.empty((3, 3, 3))
         for a in range(3):
             for b in range(3):
                 for c in range(3):
-                    i = min(max(p[0] + a - 1, 0), hi[0])
-                    j = min(max(p[1] + b - 1, 0), hi[1])
-                    k = min(max(p[2] + c - 1, 0), hi[2])
-                    f[a, b, c] = values[i, j, k]
-        g = np.empty(3)
+                    f[a, b, c] = values[i[a], j[b], k[c]]
+        g = np.array([f[2, 1, 1] - f[0, 1, 1], f[1, 2, 1] - f[1, 0, 1], f[1, 1, 2] - f[1, 1, 0]])
+        g /= 2 * sp
         h = np.empty((3, 3))
-        for a in range(3):
-            e = np.zeros(3, np.int64)
-            e[a] = 1
-            fp = f[1 + e[0], 1 + e[1], 1 + e[2]]
-            fm = f[1 - e[0], 1 - e[1], 1 - e[2]]
-            g[a] = (fp - fm) / (2 * sp[a])
-            h[a, a] = (fp - 2 * f[1, 1, 1] + fm) / sp[a] ** 2
-            for b in range(a + 1, 3):
-                u = np.ones(3, np.int64)
-                u[a] += 1
-                u[b] += 1
-                w = np.ones(3, np.int64)
-                w[a] -= 1
-                w[b] -= 1
-                pp = f[u[0], u[1], u[2]]
-                mm = f[w[0], w[1], w[2]]
-                u[b] -= 2
-                w[b] += 2
-                pm = f[u[0], u[1], u[2]]
-                mp = f[w[0], w[1], w[2]]
-                h[a, b] = h[b, a] = (pp - pm - mp + mm) / (4 * sp[a] * sp[b])
+        h[0, 0] = (f[2, 1, 1] - 2 * f[1, 1, 1] + f[0, 1, 1]) / sp[0] ** 2
+        h[1, 1] = (f[1, 2, 1] - 2 * f[1, 1, 1] + f[1, 0, 1]) / sp[1] ** 2
+        h[2, 2] = (f[1, 1, 2] - 2 * f[1, 1, 1] + f[1, 1, 0]) / sp[2] ** 2
+        h[0, 1] = h[1, 0] = (f[2, 2, 1] - f[2, 0, 1] - f[0, 2, 1] + f[0, 0, 1]) / (
+            4 * sp[0] * sp[1]
+        )
+        h[0, 2] = h[2, 0] = (f[2, 1, 2] - f[2, 1, 0] - f[0, 1, 2] + f[0, 1, 0]) / (
+            4 * sp[0] * sp[2]
+        )
+        h[1, 2] = h[2, 1] = (f[1, 2, 2] - f[1, 2, 0] - f[1, 0, 2] + f[1, 0, 0]) / (
+            4 * sp[1] * sp[2]
+        )
         gn = np.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2)
         if gn > 0:
             n = g / gn
