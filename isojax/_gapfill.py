@@ -51,6 +51,8 @@ class Fragments:
         return int(self.org.shape[0])
 
     def take(self, mask) -> Fragments:
+        if mask.dtype == np.bool_:
+            mask = np.flatnonzero(mask)  # once, not per array
         return Fragments(
             self.org[mask],
             self.size[mask],

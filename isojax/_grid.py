@@ -117,8 +117,9 @@ def _conflicts(keys, head, nxt, pts, rad, o, inv, upper, eps, x, y, z, rp):
     """Whether a dart at ``(x, y, z)`` with radius ``rp`` conflicts with a sample:
     ``|d - q|^2 < max(r_d, r_q)^2 (1 + eps)``. Class ``c`` holds radii up to
     ``upper[c]``, so its samples that can conflict lie within ``max(r_d, upper[c])``:
-    only those cells are read."""
-    for k in range(upper.shape[0]):
+    only those cells are read. The classes of large disks, which reject most
+    darts and need the fewest cells, are read first."""
+    for k in range(upper.shape[0] - 1, -1, -1):
         reach = max(rp, upper[k]) * (1 + eps)
         if _any(keys, head, nxt, pts, rad, o, inv[k], k,
                 x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
@@ -165,6 +166,35 @@ def _covered_by_one(keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, h
     return False
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rlo(frad, i, r):
+    """Box ``i``'s smallest radius: the least of its corners' ``frad``, or ``r``."""
+    if not frad.shape[0]:
+        return r
+    rlo = frad[i, 0]
+    for c in range(1, 8):
+        rlo = min(rlo, frad[i, c])
+    return rlo
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _box_covered(o0, o1, o2, h0, h1, h2, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
+    """Whether one disk covers the box of corner ``o`` and half-edges ``h`` whose
+    smallest radius is ``rlo``."""
+    return _covered_by_one(
+        keys, head, nxt, pts, rad, o, inv, upper, eps, o0 + h0, o1 + h1, o2 + h2,
+        h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7), rlo,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
+    return _box_covered(
+        org[i, 0], org[i, 1], org[i, 2], 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2],
+        _rlo(frad, i, r), keys, head, nxt, pts, rad, o, inv, upper, eps,
+    )  # fmt: skip
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
@@ -173,17 +203,32 @@ def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper,
     f = org.shape[0]
     out = np.zeros(f, np.bool_)
     for i in numba.prange(f):
-        rlo = r
-        if frad.shape[0]:
-            rlo = frad[i, 0]
-            for c in range(1, 8):
-                rlo = min(rlo, frad[i, c])
-        h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
-        cx, cy, cz = org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2
-        hx, hy, hz = h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7)
-        out[i] = _covered_by_one(
-            keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo
-        )
+        out[i] = _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _covered_blocks(perm, starts, blo, bhi, org, size, frad, r, keys, head, nxt, pts, rad, o,
+                    inv, upper, eps):  # fmt: skip
+    """:func:`_covered_radii` of the voxels, a block of voxels at a time: block ``b``
+    (its voxels ``perm[starts[b]:starts[b + 1]]``, inside its box ``[blo[b], bhi[b]]``)
+    that one disk covers under the least of its voxels' radii covers each of them,
+    and only the voxels of the other blocks are tested one by one."""
+    out = np.zeros(org.shape[0], np.bool_)
+    for b in numba.prange(starts.shape[0] - 1):
+        rlo = np.inf
+        for m in range(starts[b], starts[b + 1]):
+            rlo = min(rlo, _rlo(frad, perm[m], r))
+        lo, hi = blo[b], bhi[b]
+        whole = _box_covered(
+            lo[0], lo[1], lo[2], 0.5 * (hi[0] - lo[0]), 0.5 * (hi[1] - lo[1]),
+            0.5 * (hi[2] - lo[2]), rlo, keys, head, nxt, pts, rad, o, inv, upper, eps,
+        )  # fmt: skip
+        for m in range(starts[b], starts[b + 1]):
+            i = perm[m]
+            out[i] = whole or _cell_covered(
+                org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps
+            )
     return out
 
 
@@ -444,6 +489,53 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
     return m - 8 * i0
 
 
+@numba.njit(cache=True, nogil=True)
+def _radii_at(corners, rows, org, size, pts, lo, hi):
+    out = np.empty(rows.shape[0])
+    shifted = org.shape[0] > 0
+    for i in range(rows.shape[0]):
+        j = rows[i]
+        px, py, pz = pts[i, 0], pts[i, 1], pts[i, 2]
+        if shifted:
+            px, py, pz = px - org[j, 0], py - org[j, 1], pz - org[j, 2]
+        tx = min(max(px / size[j, 0], 0.0), 1.0)
+        ty = min(max(py / size[j, 1], 0.0), 1.0)
+        tz = min(max(pz / size[j, 2], 0.0), 1.0)
+        f = corners[j]
+        x00 = f[0] + tx * (f[1] - f[0])
+        x10 = f[2] + tx * (f[3] - f[2])
+        x01 = f[4] + tx * (f[5] - f[4])
+        x11 = f[6] + tx * (f[7] - f[6])
+        y0 = x00 + ty * (x10 - x00)
+        y1 = x01 + ty * (x11 - x01)
+        out[i] = min(max(y0 + tz * (y1 - y0), lo), hi)
+    return out
+
+
+def radii_at(corners, rows, org, size, pts, lo: float, hi: float) -> np.ndarray:
+    """The trilinear field ``corners[rows]`` (corner ``dx + 2 dy + 4 dz``) at points
+    ``pts`` of the boxes ``org[rows]``, ``size[rows]`` (``org`` None: ``pts`` are
+    box-local), clipped to ``[lo, hi]``: :func:`isojax._gapfill.trilinear`, compiled."""
+    org = np.zeros((0, 3)) if org is None else org
+    rows = np.asarray(rows, np.int64)
+    pts = np.ascontiguousarray(pts, np.float64)
+    return _radii_at(corners, rows, org, size, pts, float(lo), float(hi))
+
+
+def voxel_blocks(org: np.ndarray, size: np.ndarray, b: int):
+    """The voxels (corners ``org``, one size) grouped into blocks of ``b^3`` voxels:
+    ``perm`` (voxels by block), ``starts`` (block ``k`` is ``perm[starts[k]:starts[k+1]]``)
+    and each block's box ``lo``, ``hi`` (k, 3) around its voxels."""
+    ijk = np.floor((org - org.min(axis=0)) / size[0] + 0.5).astype(np.int64) // b
+    key = (ijk[:, 0] * (ijk[:, 1].max() + 1) + ijk[:, 1]) * (ijk[:, 2].max() + 1) + ijk[:, 2]
+    perm = np.argsort(key, kind="stable")
+    k = key[perm]
+    starts = np.flatnonzero(np.concatenate([[True], k[1:] != k[:-1], [True]]))
+    lo = np.minimum.reduceat(org[perm], starts[:-1], axis=0)
+    hi = np.maximum.reduceat((org + size)[perm], starts[:-1], axis=0)
+    return perm, starts, lo, hi
+
+
 class GridPacking:
     """Accepted samples of a Poisson-disk set on a grid, uniform or adaptive.
 
@@ -571,6 +663,16 @@ class GridPacking:
             return fr.take(~cov)
         vals, org, size, nb = _covered(fr.vals, fr.org, fr.size, *self._uniform_state())
         return Fragments(org, size, vals, None, fr.depth, nb)
+
+    def prune_blocks(self, fr: Fragments, blocks) -> Fragments:
+        """:meth:`prune` of the voxels ``fr`` under the adaptive rule, testing the blocks
+        of :func:`voxel_blocks` first (the same fragments are left, fewer tests)."""
+        frad = np.zeros((0, 8)) if fr.rad is None else fr.rad
+        cov = _covered_blocks(
+            *blocks, fr.org, fr.size, frad, self.r, *self._state(), self._rad, self.origin,
+            self.inv, self.upper, self.eps,
+        )  # fmt: skip
+        return fr.take(~cov)
 
     def split(self, fr: Fragments) -> Fragments:
         """The children that meet the surface and no disk covers.

@@ -69,7 +69,7 @@ from . import _frame
 from . import _kernels as K
 from . import _pipeline as pipe
 from ._gapfill import LANES, Fragments, box_darts, split, trilinear
-from ._grid import GridPacking
+from ._grid import GridPacking, radii_at, voxel_blocks
 from ._info import Fractions
 from ._streams import Salt, derive, seeds_from_key
 from ._validate import check_key, check_lam, check_radius, check_surface, ram_bytes
@@ -254,8 +254,7 @@ def poisson_disk(
     key = check_key(key)
     check_surface(surf)
     opts = TableOptions(weights, regions)
-    sizes = _host_cells(surf).size
-    if sizes.size and np.any(sizes != sizes[0]):
+    if not _host_cells(surf).one_size:
         raise ValueError(
             "poisson_disk needs cells of one size (a table from isojax.isosurface of a Volume); "
             "this table's cells differ in size"
@@ -314,15 +313,14 @@ class _Run:
         """Radii of darts in rows ``rows`` of the valid cells (world points)."""
         if self.field is None:
             return np.full(pts.shape[0], self.r_w)
-        t = (pts - self.host.org[rows]) / self.host.size[rows]
-        return np.clip(trilinear(self.field[rows], t), self.r_w, self.lam * self.r_w)
+        host = self.host
+        return radii_at(self.field, rows, host.org, host.size, pts, self.r_w, self.lam * self.r_w)
 
     def fragment_radii(self, local: np.ndarray, frag: np.ndarray, fr: Fragments) -> np.ndarray:
         """Radii of darts at fragment-local points ``local`` of fragments ``frag``."""
         if fr.rad is None:
             return np.full(local.shape[0], self.r_w)
-        t = local / fr.size[frag]
-        return np.clip(trilinear(fr.rad[frag], t), self.r_w, self.lam * self.r_w)
+        return radii_at(fr.rad, frag, None, fr.size, local, self.r_w, self.lam * self.r_w)
 
 
 class _HostCells(NamedTuple):
@@ -334,7 +332,8 @@ class _HostCells(NamedTuple):
     vals: np.ndarray  # (m, 8) corner values minus the level
     lo: np.ndarray | None  # (3,) the box of the cells (None without cells)
     hi: np.ndarray | None
-    regions: dict  # region table -> row of the valid cells of each region
+    regions: dict  # region table -> row of the valid cells of each region; ("blocks", b) -> blocks
+    one_size: bool  # all cells have one size
 
 
 _HOST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -350,7 +349,8 @@ def _host_cells(surf: Isosurface) -> _HostCells:
         vals = K.to_numpy(surf.corners)[index].astype(np.float64) - float(surf.level)
         lo = org.min(axis=0) if index.size else None
         hi = (org + size).max(axis=0) if index.size else None
-        got = _HOST[surf] = _HostCells(index, org, size, vals, lo, hi, {})
+        one = not index.size or bool(np.all(size == size[0]))
+        got = _HOST[surf] = _HostCells(index, org, size, vals, lo, hi, {}, one)
     return got
 
 
@@ -453,6 +453,27 @@ def _initial_darts(run: _Run, table, cell_of_region, pilot, pilot_rad, expect: f
         run.add(pts, run.cell_radii(pts, cell_of_region[reg]))
 
 
+_MAX_BLOCK = 16  # voxels per block edge at most (the voxel prune's first test)
+
+
+def _prune_voxels(run: _Run, fr: Fragments) -> Fragments:
+    """:func:`_prune` of the voxels; adaptive radii: blocks of ``b^3`` voxels first (a
+    covered block drops all its voxels at once; the same voxels are left), ``b`` the
+    largest power of 2 up to 3 median radii of the samples so far over the voxel
+    diagonal (timed best on headsq and the CT bunny), where that is 2 or more."""
+    pack = run.pack
+    if fr.rad is None or not isinstance(pack, GridPacking) or not fr.n or not pack.n:
+        return _prune(run, fr)
+    ratio = 3.0 * float(np.median(pack.radii)) / float(np.sqrt(np.sum(fr.size[0] ** 2)))
+    b = min(1 << max(0, math.floor(math.log2(ratio))), _MAX_BLOCK)
+    if b < 2:
+        return _prune(run, fr)
+    key = ("blocks", b)
+    if key not in run.host.regions:
+        run.host.regions[key] = voxel_blocks(fr.org, fr.size, b)
+    return pack.prune_blocks(fr, run.host.regions[key])
+
+
 def _prune(run: _Run, fr: Fragments) -> Fragments:
     """Drop the fragments one disk covers."""
     if isinstance(run.pack, GridPacking):
@@ -479,7 +500,7 @@ def _gap_fill(run: _Run, weights: str, expect: float):
     # start at the depth where one disk can cover a fragment
     diag = float(np.sqrt(np.sum(host.size[0] ** 2))) if host.index.size else 0.0
     depth0 = max(0, math.ceil(math.log2(max(diag / run.r_w, 1.0))))
-    fr = _prune(run, fr)
+    fr = _prune_voxels(run, fr)
     while fr.n and fr.depth < depth0:
         # fresh nearest samples per level: a voxel's are poor ones for its far sub-boxes
         fr = _prune(run, _split_live(run, fr))

@@ -53,12 +53,37 @@ def radius_field(adaptive, surf: Isosurface, r_w: float, lam: float, cells) -> n
             )
         if cells.size != vals.shape[0]:  # else every cell is valid: cells == arange(M)
             vals = vals[cells]
-    if not np.all(np.isfinite(vals)):
+    out, bad = _scaled(vals, float(surf.scale), float(r_w), float(lam * r_w))
+    if bad == 1:
         raise ValueError("the radius field has NaN or infinite values on the surface's cells")
-    if np.any(vals <= 0):
+    if bad == 2:
         raise ValueError("the radius field must be positive")
-    out = vals * surf.scale
-    return np.clip(out, r_w, lam * r_w, out=out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _scaled(vals, scale, lo, hi):
+    """``clip(vals * scale, lo, hi)`` in one pass, and 1 if a value is not finite, else
+    2 if one is not positive, else 0."""
+    out = np.empty(vals.shape)
+    n = vals.shape[0]
+    nchunk = min(n, 64)
+    flags = np.zeros(max(nchunk, 1), np.int64)
+    for t in numba.prange(nchunk):
+        for i in range(t * n // nchunk, (t + 1) * n // nchunk):
+            for c in range(vals.shape[1]):
+                v = vals[i, c]
+                if not np.isfinite(v):
+                    flags[t] = 1
+                elif v <= 0 and flags[t] == 0:
+                    flags[t] = 2
+                out[i, c] = min(max(v * scale, lo), hi)
+    bad = 0
+    for t in range(flags.shape[0]):
+        if flags[t] == 1:
+            return out, 1
+        bad = max(bad, flags[t])
+    return out, bad
 
 
 def _vertex_curvature(vol, surf: Isosurface):

@@ -389,6 +389,62 @@ def test_grid_adaptive_covering_equals_brute_force():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("b", [2, 4, 8])
+def test_block_prune_equals_voxel_prune(b):
+    """The voxel prune by blocks (a block one disk covers drops all its voxels) leaves
+    exactly the voxels that the voxel-by-voxel adaptive prune leaves, on a grid of
+    voxels of a thin shell (blocks partly filled, some covered, some not). Control:
+    blocks whose boxes are shrunk by a quarter drop voxels that no disk covers."""
+    rng = np.random.default_rng(b)
+    r, lam, h = 0.02, 8.0, 0.01
+    ijk = np.stack(np.meshgrid(*[np.arange(40)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    c = (ijk + 0.5) * h - 0.2
+    shell = np.abs(np.linalg.norm(c, axis=1) - 0.15) < 0.01
+    org = ijk[shell] * h + 0.1  # away from the grid's origin
+    size = np.full(org.shape, h)
+    frad = r * 2.0 ** rng.uniform(0, 3, (org.shape[0], 8))
+    fr = GF.Fragments(org, size, rng.normal(size=(org.shape[0], 8)), frad, 0)
+    pts = org[rng.choice(org.shape[0], 300, replace=False)] + h * rng.random((300, 3))
+    g = GridPacking(r, P._EPS, np.zeros(3), np.ones(3), lam)
+    g.add(pts, np.minimum(r * 2.0 ** rng.uniform(0, 3.2, 300), lam * r))
+    want = g.prune(fr)
+    blocks = _grid_module.voxel_blocks(org, size, b)
+    perm, starts, lo, hi = blocks
+    assert np.array_equal(np.sort(perm), np.arange(org.shape[0]))
+    assert np.all(org[perm] >= np.repeat(lo, np.diff(starts), axis=0))
+    assert np.all(org[perm] + h <= np.repeat(hi, np.diff(starts), axis=0))
+    covered = _grid_module._covered_blocks(
+        *blocks, org, size, frad, r, *g._state(), g._rad, g.origin, g.inv, g.upper, g.eps
+    )
+    assert 0.1 < covered.mean() < 0.9
+    got = g.prune_blocks(fr, blocks)
+    for a, w in zip((got.org, got.vals, got.rad), (want.org, want.vals, want.rad), strict=True):
+        np.testing.assert_array_equal(a, w)
+    mid, half = 0.5 * (lo + hi), 0.375 * (hi - lo)
+    shrunk = g.prune_blocks(fr, (perm, starts, mid - half, mid + half))
+    assert shrunk.n < want.n
+
+
+def test_compiled_radii_equal_numpy_trilinear():
+    """The compiled radius lookup equals numpy's trilinear interpolation, clipped, for
+    world points (box origins subtracted) and box-local ones, points outside their
+    box included (clamped to it)."""
+    rng = np.random.default_rng(0)
+    corners = rng.uniform(0.5, 3.0, (50, 8))
+    org, size = rng.normal(size=(50, 3)), rng.uniform(0.1, 2.0, (50, 3))
+    rows = rng.integers(0, 50, 2000)
+    t = rng.uniform(-0.2, 1.2, (2000, 3))
+    local = t * size[rows]
+    want = np.clip(GF.trilinear(corners[rows], t), 1.0, 2.5)
+    got = _grid_module.radii_at(corners, rows, org, size, org[rows] + local, 1.0, 2.5)
+    np.testing.assert_allclose(got, want, rtol=1e-14)
+    np.testing.assert_array_equal(
+        _grid_module.radii_at(corners, rows, None, size, local, 1.0, 2.5),
+        np.clip(GF.trilinear(corners[rows], local / size[rows]), 1.0, 2.5),
+    )
+    assert np.any(got == 1.0) and np.any(got == 2.5) and np.any((got > 1.0) & (got < 2.5))
+
+
 def test_kdtree_fallback_is_maximal(sphere_surf, monkeypatch):
     """A box too large for the grid's keys falls back to k-d trees: still maximal,
     with minimum distance r, and the same RSA density (within 3 %) as the grid."""
