@@ -73,12 +73,12 @@ class BoxRows:
     are few compiled kernels to load in a fresh process.
     """
 
-    vals: jax.Array  # (cap, 8) corner values minus the level, padded
-    size: jax.Array  # (cap, 3)
-    count: jax.Array  # int32: the real boxes, the rest is padding
-    reject_below: jax.Array  # uint32: 2**32 mod count (kernels.lemire_threshold)
-    thresholds: jax.Array  # (2,) chart thresholds
-    bounds: jax.Array  # (3,) per-chart bounds
+    vals: np.ndarray  # (cap, 8) float32 corner values minus the level, padded
+    size: np.ndarray  # (cap, 3) float32
+    count: np.int32  # the real boxes, the rest is padding
+    reject_below: np.uint32  # 2**32 mod count (kernels.lemire_threshold)
+    thresholds: np.ndarray  # (2,) float32 chart thresholds
+    bounds: np.ndarray  # (3,) float32 per-chart bounds
 
     @classmethod
     def of(cls, vals: np.ndarray, size: np.ndarray, bounds) -> BoxRows:
@@ -89,13 +89,14 @@ class BoxRows:
         s = np.ones((cap, 3), np.float32)
         s[:n] = size
         q, _ = chart_choice(size[0])
+        # host arrays: the kernel call moves them (one batch: cheaper than six device_puts)
         return cls(
-            K.to_device(v),
-            K.to_device(s),
-            jnp.int32(n),
-            jnp.uint32(K.lemire_threshold(n)),
-            K.to_device(q, np.float32),
-            K.to_device(bounds, np.float32),
+            v,
+            s,
+            np.int32(n),
+            np.uint32(K.lemire_threshold(n)),
+            np.asarray(q, np.float32),
+            np.asarray(bounds, np.float32),
         )
 
     def __call__(self, slot, coin):
@@ -149,8 +150,8 @@ class Proposals:
         """Dispatch proposals ``start .. start + batch - 1`` (device arrays, not waited for)."""
         slot, coin, xi, eta, u = self.draw(
             self.seeds,
-            jnp.uint32(start & 0xFFFFFFFF),
-            jnp.uint32(start >> 32),
+            np.uint32(start & 0xFFFFFFFF),
+            np.uint32(start >> 32),
             batch=self.batch,
         )
         row, region = self.rows(slot, coin)
