@@ -69,6 +69,7 @@ TARGET_RATE = 100e3  # points / s to verified maximality
 TARGET_RATIO = 2.0  # x pymeshlab points / s
 WARMUP = 3  # calls between the first call and the timed ones
 TARGET_E2E = 2.0  # isojax poisson-disk / (marching cubes + pymeshlab), fresh processes
+TARGET_ADAPTIVE = 30e3  # adaptive (curvature_radius, lam 8) points / s on the scans
 
 
 # --------------------------------------------------------------------------- helpers
@@ -197,6 +198,53 @@ def bench_isojax(surf, r, repeat, tester):
     return row
 
 
+def rule_min_ratio(pd) -> float:
+    """Smallest ``|p - q| / max(r_p, r_q)`` over all pairs (>= 1: the paper's rule)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pd.points)
+    pairs = tree.query_pairs(float(pd.radii.max()), output_type="ndarray")
+    if not len(pairs):
+        return float("inf")
+    d = np.linalg.norm(pd.points[pairs[:, 0]] - pd.points[pairs[:, 1]], axis=1)
+    return float(np.min(d / np.maximum(pd.radii[pairs[:, 0]], pd.radii[pairs[:, 1]])))
+
+
+def bench_adaptive(vol, surf, r, lam, repeat, n_test):
+    """Adaptive sampling with ``curvature_radius(vol, surf, r, lam)``: the field's time,
+    then as :func:`bench_isojax` (first call, warm-up, best of ``repeat``), and the
+    result checked under the paper's rule (minimum ``|p - q| / max(r_p, r_q)``, the
+    coverage ratio of ``isojax.coverage``)."""
+    import jax
+
+    import isojax
+
+    t_field, field = timed(lambda: isojax.curvature_radius(vol, surf, r, lam))
+
+    def run(i):
+        return isojax.poisson_disk(jax.random.key(i), surf, radius=r, adaptive=field, lam=lam)
+
+    t_first, _ = timed(lambda: run(10_000))
+    for i in range(WARMUP):
+        run(20_000 + i)
+    t_best, (pd, info) = best_of(run, repeat)
+    cov = isojax.coverage(jax.random.key(1), pd, surf, n_test)
+    return {
+        "lam": lam,
+        "field_s": t_field,
+        "first_s": t_first,
+        "best_s": t_best,
+        "points": info.count,
+        "points_per_s": info.count / t_best,
+        "rule_min_ratio": rule_min_ratio(pd),
+        "coverage_ratio": cov.ratio,
+        "maximal": bool(info.maximal),
+        "verified": bool(info.maximal and cov.ratio <= 1.0),
+        "iterations": info.iterations,
+        "fragments": list(info.fragments),
+    }
+
+
 def import_peers() -> dict:
     """The peers that can be imported, name -> module; one printed line per missing one."""
     peers = {}
@@ -281,7 +329,7 @@ def bench_e2e(file, level, r, r_w, repeat):
 # --------------------------------------------------------------------------- one input
 
 
-def run_input(label, vol, level, radii, repeat, n_test, peers, file=None):
+def run_input(label, vol, level, radii, repeat, n_test, peers, file=None, lam=0.0):
     import isojax
 
     load_before = loadavg()
@@ -324,6 +372,13 @@ def run_input(label, vol, level, radii, repeat, n_test, peers, file=None):
                 "points_per_s_with_mc"
             ]
         run = {"radius": r, "radius_world": r * surf.scale, "rows": rows}
+        if lam > 1 and file is not None:
+            run["adaptive"] = a = bench_adaptive(vol, surf, r, lam, repeat, n_test)
+            print(
+                f"[{label} r={r:g}] adaptive (lam {lam:g}) best {a['best_s']:.3f} s, "
+                f"{a['points']:,} points -> {a['points_per_s']:,.0f} points/s",
+                flush=True,
+            )
         if file is not None and "pymeshlab" in peers:
             run["e2e_s"] = bench_e2e(file, level, r, r * surf.scale, repeat)
             print(f"[{label} r={r:g}] end to end, fresh processes: {run['e2e_s']}", flush=True)
@@ -401,6 +456,17 @@ def print_table(label, res, repeat, n_test, first_label, skipped):
                 f"  isojax / pymeshlab points/s: {iso['x_pymeshlab']:.3f}x "
                 f"(with prep: {iso['x_pymeshlab_with_prep']:.3f}x)"
             )
+        if "adaptive" in run:
+            a = run["adaptive"]
+            print(
+                f"  isojax adaptive (curvature_radius, lam {a['lam']:g}, field "
+                f"{a['field_s']:.3f} s): {a['points']:,} points, first {a['first_s']:.2f} s, "
+                f"best {a['best_s']:.3f} s -> {a['points_per_s']:,.0f} points/s; min |p-q| / "
+                f"max(r_p, r_q) {a['rule_min_ratio']:.4f}, coverage ratio "
+                f"{a['coverage_ratio']:.4f}, {a['iterations']} iterations, fragments "
+                f"{a['fragments']}  [target >= {TARGET_ADAPTIVE / 1e3:.0f}k points/s: "
+                f"{yes(a['verified'] and a['points_per_s'] >= TARGET_ADAPTIVE)}]"
+            )
         if "e2e_s" in run:
             e = run["e2e_s"]
             print(
@@ -448,6 +514,14 @@ def main(argv=None):
         default=1_000_000,
         help="surface points of the coverage test (default 1_000_000)",
     )
+    p.add_argument(
+        "--adaptive",
+        type=float,
+        default=8.0,
+        metavar="LAM",
+        help="also adaptive sampling (curvature_radius, radii in [r, LAM r]) on the inputs "
+        "read from files, at every radius (default 8; 0: off)",
+    )
     p.add_argument("--out", type=Path, default=None, help="write all results as JSON here")
     args = p.parse_args(argv)
     inputs = args.inputs or list(QUICK_INPUTS if args.quick else INPUTS)
@@ -474,7 +548,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     for label, vol, level, file in load_inputs(inputs, args.quick):
         results[label] = run_input(
-            label, vol, level, radii, args.repeat, args.test_points, peers, file
+            label, vol, level, radii, args.repeat, args.test_points, peers, file, args.adaptive
         )
     first = next(iter(results), None)
 
@@ -497,7 +571,11 @@ def main(argv=None):
             "test_points": args.test_points,
             "quick": args.quick,
             "skipped_peers": skipped,
-            "targets": {"points_per_s": TARGET_RATE, "x_pymeshlab": TARGET_RATIO},
+            "targets": {
+                "points_per_s": TARGET_RATE,
+                "x_pymeshlab": TARGET_RATIO,
+                "adaptive_points_per_s": TARGET_ADAPTIVE,
+            },
             "results": results,
             "total_s": total,
         }

@@ -596,7 +596,9 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
 
     Returns a :class:`Coverage`: ``distance``, the largest distance (world units)
     from a test point to its nearest sample, and ``ratio``, the largest
-    ``min_q |x - q| / max(r(x), r(q))`` (uniform: ``distance / r``). A maximal
+    ``min_q |x - q| / max(r(x), r(q))`` (uniform: ``distance / r``; adaptive: the
+    16 nearest samples bound it from above, and where that bound exceeds 1 every
+    sample that could cover ``x`` is tried, so ``ratio > 1`` is exact). A maximal
     sampling has ``ratio <= 1``: no test point could be added without a conflict.
     ``ratio_own`` is the largest ``distance / r(x)`` (equal to ``ratio`` for
     uniform sampling; for adaptive sampling under the paper's rule a point may be
@@ -627,7 +629,8 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
     reg = np.concatenate(reg_l)[:n]
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(_frame.from_world(_frame.of(surf), pd.points))  # x is in the aligned frame
+    aligned = _frame.from_world(_frame.of(surf), pd.points)  # x is in the aligned frame
+    tree = cKDTree(aligned)
     d, j = tree.query(x, k=1, workers=-1)
     if pd.field is None:
         rx = np.full(n, pd.radius * pd.scale)
@@ -644,15 +647,13 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         dk, jk = tree.query(x, k=k, workers=-1)
         dk, jk = dk.reshape(n, k), jk.reshape(n, k)
         ratio = np.minimum(ratio, np.min(dk / np.maximum(rx[:, None], pd.radii[jk]), axis=1))
-        # large disks farther than the k nearest samples
-        big = pd.radii > np.median(pd.radii)
-        if np.any(big) and np.any(ratio > 1):
-            bad = np.flatnonzero(ratio > 1)
-            bt = cKDTree(pd.points[big])
-            db, jb = bt.query(x[bad], k=min(16, int(big.sum())))
-            db, jb = db.reshape(bad.size, -1), jb.reshape(bad.size, -1)
-            rb = pd.radii[big][jb]
-            ratio[bad] = np.minimum(ratio[bad], np.min(db / np.maximum(rx[bad, None], rb), axis=1))
+        # where that bound exceeds 1: every sample that could cover x, exactly (a
+        # large disk may cover x from farther than the k nearest samples)
+        for i in np.flatnonzero(ratio > 1):
+            near = tree.query_ball_point(x[i], max(rx[i], float(pd.radii.max())))
+            if near:
+                dq = np.linalg.norm(aligned[near] - x[i], axis=1)
+                ratio[i] = min(ratio[i], float(np.min(dq / np.maximum(rx[i], pd.radii[near]))))
     worst = int(np.argmax(ratio))
     return Coverage(
         distance=float(d.max()),

@@ -619,6 +619,31 @@ def test_adaptive_function_rule_and_coverage(torus_surf):
     assert left > 2 * right
 
 
+def test_adaptive_coverage_finds_a_far_large_disk(sphere_surf):
+    """``coverage`` under the adaptive rule is exact where its nearest-sample bound
+    exceeds 1: one large disk at the centre covers the whole sphere, behind 80
+    nearer medium disks that cover nothing (and 200 tiny far ones). Control: the
+    16 nearest samples alone would report the sphere uncovered."""
+    s = sphere_surf.scale
+    x = np.asarray(isojax.sample(jax.random.key(3), sphere_surf, 20_000)[0], np.float64)
+    c = x.mean(axis=0)
+    rs = float(np.linalg.norm(x - c, axis=1).mean())
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(80, 3))
+    medium = c + 0.5 * rs * u / np.linalg.norm(u, axis=1, keepdims=True)
+    far = c + 10 * rs + rng.random((200, 3))
+    pts = np.concatenate([[c], medium, far])
+    radii = np.concatenate([[1.5 * rs], np.full(80, 0.1 * rs), np.full(200, 1e-3 * rs)])
+    field = np.full((sphere_surf.num_cells, 8), 1e-3 * rs)
+    pd = isojax.PoissonDisk(pts, radii, 1e-3 * rs / s, 1500.0, s, field)
+    cov = isojax.coverage(jax.random.key(4), pd, sphere_surf, n=20_000)
+    assert 0.6 < cov.ratio < 0.7  # |x - c| / (1.5 rs)
+    from scipy.spatial import cKDTree
+
+    dk, jk = cKDTree(pts).query(x, k=16)
+    assert np.max(np.min(dk / np.maximum(1e-3 * rs, radii[jk]), axis=1)) > 1
+
+
 def test_vertex_curvature_of_sphere():
     """Level sets of a sphere distance field through a vertex p are spheres of radius |p|."""
     vol = isojax.examples.sphere(48)
