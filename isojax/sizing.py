@@ -101,7 +101,13 @@ def _vertex_curvature(vol, surf: Isosurface):
     if np.any(ijk < 0) or np.any(ijk >= shape):
         raise ValueError("the surface table does not belong to this volume (cells outside it)")
     lin = np.ravel_multi_index(ijk.T, values.shape)
-    uniq, inv = np.unique(lin, return_inverse=True)
+    # the unique vertices by marking them on the grid (one byte per voxel): np.unique
+    # sorts all M * 8 corners (1.4 s for the pelvis's 5 M, against 0.4 s)
+    mark = np.zeros(values.size, np.bool_)
+    mark[lin] = True
+    uniq = np.flatnonzero(mark)
+    del mark
+    inv = np.searchsorted(uniq, lin)
     values = values.view(np.ndarray)  # a memmap or other subclass: the same buffer
     if not values.dtype.isnative or values.dtype.kind not in "iuf":
         values = values.astype(np.float64)  # numba reads native ints and floats
