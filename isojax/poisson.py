@@ -598,8 +598,9 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
     from a test point to its nearest sample, and ``ratio``, the largest
     ``min_q |x - q| / max(r(x), r(q))`` (uniform: ``distance / r``; adaptive: the
     16 nearest samples bound it from above, and where that bound exceeds 1 every
-    sample that could cover ``x`` is tried, so ``ratio > 1`` is exact). A maximal
-    sampling has ``ratio <= 1``: no test point could be added without a conflict.
+    sample that could cover ``x`` is tried, so ``ratio <= 1`` exactly when every
+    test point is covered). A maximal sampling has ``ratio <= 1``: no test point
+    could be added without a conflict.
     ``ratio_own`` is the largest ``distance / r(x)`` (equal to ``ratio`` for
     uniform sampling; for adaptive sampling under the paper's rule a point may be
     covered by a larger neighbouring disk, so it can exceed 1 where ``r`` varies).
@@ -648,12 +649,23 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
         dk, jk = dk.reshape(n, k), jk.reshape(n, k)
         ratio = np.minimum(ratio, np.min(dk / np.maximum(rx[:, None], pd.radii[jk]), axis=1))
         # where that bound exceeds 1: every sample that could cover x, exactly (a
-        # large disk may cover x from farther than the k nearest samples)
-        for i in np.flatnonzero(ratio > 1):
-            near = tree.query_ball_point(x[i], max(rx[i], float(pd.radii.max())))
-            if near:
-                dq = np.linalg.norm(aligned[near] - x[i], axis=1)
-                ratio[i] = min(ratio[i], float(np.min(dq / np.maximum(rx[i], pd.radii[near]))))
+        # large disk may cover x from farther than the k nearest samples); worst
+        # bound first, until the largest exact ratio bounds the rest
+        bad = np.flatnonzero(ratio > 1)
+        bad = bad[np.argsort(-ratio[bad], kind="stable")]
+        rmax, top = float(pd.radii.max()), 0.0
+        for at in range(0, bad.size, 4096):
+            i = bad[at : at + 4096]
+            if ratio[i[0]] <= top:
+                break
+            near = tree.query_ball_point(x[i], np.maximum(rx[i], rmax), workers=-1)
+            owner = np.repeat(np.arange(i.size), [len(q) for q in near])
+            q = np.fromiter((k for row in near for k in row), np.int64, owner.size)
+            dq = np.linalg.norm(aligned[q] - x[i][owner], axis=1)
+            exact = np.full(i.size, np.inf)
+            np.minimum.at(exact, owner, dq / np.maximum(rx[i][owner], pd.radii[q]))
+            ratio[i] = np.minimum(ratio[i], exact)
+            top = max(top, float(ratio[i].max()))
     worst = int(np.argmax(ratio))
     return Coverage(
         distance=float(d.max()),

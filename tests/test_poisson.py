@@ -642,6 +642,12 @@ def test_adaptive_coverage_finds_a_far_large_disk(sphere_surf):
 
     dk, jk = cKDTree(pts).query(x, k=16)
     assert np.max(np.min(dk / np.maximum(1e-3 * rs, radii[jk]), axis=1)) > 1
+    # without the large disk the sphere is not covered: the ratio reported is the
+    # exact one at the worst test point (every sample tried)
+    pd = isojax.PoissonDisk(pts[1:], radii[1:], 1e-3 * rs / s, 1500.0, s, field)
+    cov = isojax.coverage(jax.random.key(4), pd, sphere_surf, n=20_000)
+    exact = np.min(np.linalg.norm(pts[1:] - cov.worst, axis=1) / np.maximum(1e-3 * rs, radii[1:]))
+    assert cov.ratio > 1 and np.isclose(cov.ratio, exact, rtol=1e-12)
 
 
 def test_vertex_curvature_of_sphere():
