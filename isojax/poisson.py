@@ -454,17 +454,19 @@ def _initial_darts(run: _Run, table, cell_of_region, pilot, pilot_rad, expect: f
 
 
 _MAX_BLOCK = 16  # voxels per block edge at most (the voxel prune's first test)
+_BLOCK_VOXELS = 1 << 16  # fewer voxels: tested one by one (blocks were no faster on headsq)
 
 
 def _prune_voxels(run: _Run, fr: Fragments) -> Fragments:
-    """:func:`_prune` of the voxels; adaptive radii: blocks of ``b^3`` voxels first (a
-    covered block drops all its voxels at once; the same voxels are left), ``b`` the
-    largest power of 2 up to 3 median radii of the samples so far over the voxel
-    diagonal (timed best on headsq and the CT bunny), where that is 2 or more."""
+    """:func:`_prune` of the voxels; adaptive radii on many voxels: blocks of ``b^3``
+    voxels first (a covered block drops all its voxels at once; the same voxels are
+    left), ``b`` the largest power of 2 up to 1.5 median radii of the samples so far
+    over the voxel diagonal (timed best on the CT bunny: b = 4), where that is 2 or
+    more."""
     pack = run.pack
-    if fr.rad is None or not isinstance(pack, GridPacking) or not fr.n or not pack.n:
+    if fr.rad is None or not isinstance(pack, GridPacking) or fr.n < _BLOCK_VOXELS or not pack.n:
         return _prune(run, fr)
-    ratio = 3.0 * float(np.median(pack.radii)) / float(np.sqrt(np.sum(fr.size[0] ** 2)))
+    ratio = 1.5 * float(np.median(pack.radii)) / float(np.sqrt(np.sum(fr.size[0] ** 2)))
     b = min(1 << max(0, math.floor(math.log2(ratio))), _MAX_BLOCK)
     if b < 2:
         return _prune(run, fr)

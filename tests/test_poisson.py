@@ -425,6 +425,32 @@ def test_block_prune_equals_voxel_prune(b):
     assert shrunk.n < want.n
 
 
+def test_block_prune_leaves_the_same_sampling(monkeypatch):
+    """On a surface of more than 65 k voxels adaptive sampling prunes the voxels by
+    blocks first, and gives for a key exactly the set it gives voxel by voxel;
+    the set is maximal under the paper's rule."""
+    vol = isojax.examples.torus(224)
+    surf = isojax.isosurface(vol, 0.0)
+    assert int(np.asarray(surf.valid).sum()) >= P._BLOCK_VOXELS
+    field = isojax.curvature_radius(vol, surf, 0.01, 8.0)
+    calls = []
+    real = GridPacking.prune_blocks
+
+    def spy(self, fr, blocks):
+        calls.append(blocks[1].size - 1)
+        return real(self, fr, blocks)
+
+    monkeypatch.setattr(GridPacking, "prune_blocks", spy)
+    pd, info = isojax.poisson_disk(jax.random.key(8), surf, 0.01, adaptive=field, lam=8.0)
+    assert calls and calls[0] < surf.num_cells  # blocks were tested
+    monkeypatch.setattr(P, "_BLOCK_VOXELS", 1 << 62)
+    again, _ = isojax.poisson_disk(jax.random.key(8), surf, 0.01, adaptive=field, lam=8.0)
+    assert len(calls) == 1
+    np.testing.assert_array_equal(pd.points, again.points)
+    assert info.maximal and min_distance_ratio(pd) >= 1.0
+    assert isojax.coverage(jax.random.key(9), pd, surf, n=200_000).ratio <= 1.0
+
+
 def test_compiled_radii_equal_numpy_trilinear():
     """The compiled radius lookup equals numpy's trilinear interpolation, clipped, for
     world points (box origins subtracted) and box-local ones, points outside their
