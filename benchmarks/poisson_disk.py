@@ -16,7 +16,11 @@ one process and on the same surface:
    radius ``r * surf.scale`` (timed with and without marching cubes), and Open3D
    ``sample_points_poisson_disk`` asked for isojax's point count. A peer that
    cannot be imported is skipped with a printed line.
-4. For inputs read from a file: end to end in fresh processes (what a user at
+4. For inputs read from a file, adaptive sampling (``--adaptive LAM``, default 8):
+   ``curvature_radius(vol, surf, r, LAM)`` (timed apart), then steady state as in
+   2., checked under the paper's rule (smallest ``|p - q| / max(r_p, r_q)``, and
+   ``isojax.coverage``'s ratio).
+5. For inputs read from a file: end to end in fresh processes (what a user at
    the shell waits for, persistent caches warm from one earlier run),
    ``isojax poisson-disk FILE`` against marching cubes + pymeshlab
    (``_mc_pymeshlab.py``: pynrrd, scikit-image, pymeshlab), each from reading
@@ -528,6 +532,8 @@ def main(argv=None):
     radii = args.radii or list(QUICK_RADII if args.quick else RADII)
     if args.repeat <= 0 or args.test_points <= 0 or min(radii) <= 0:
         p.error("--repeat, --test-points and --radii must be positive")
+    if args.adaptive != 0 and not args.adaptive >= 1:
+        p.error("--adaptive must be 0 (off) or a lam >= 1")
 
     info = machine()
     print(
