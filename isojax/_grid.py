@@ -667,9 +667,8 @@ class GridPacking:
     def prune_blocks(self, fr: Fragments, blocks) -> Fragments:
         """:meth:`prune` of the voxels ``fr`` under the adaptive rule, testing the blocks
         of :func:`voxel_blocks` first (the same fragments are left, fewer tests)."""
-        frad = np.zeros((0, 8)) if fr.rad is None else fr.rad
         cov = _covered_blocks(
-            *blocks, fr.org, fr.size, frad, self.r, *self._state(), self._rad, self.origin,
+            *blocks, fr.org, fr.size, fr.rad, self.r, *self._state(), self._rad, self.origin,
             self.inv, self.upper, self.eps,
         )  # fmt: skip
         return fr.take(~cov)

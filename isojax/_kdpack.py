@@ -9,12 +9,19 @@ the grid's, so both give the same sets.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["TreePacking", "greedy"]
+__all__ = ["TreePacking", "greedy", "flatten"]
+
+
+def flatten(lists) -> tuple[np.ndarray, np.ndarray]:
+    """The lengths of ``lists`` and their items in one array (k-d tree ball queries)."""
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
+    return counts, np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
 
 
 def greedy(n: int, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

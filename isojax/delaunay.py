@@ -55,7 +55,6 @@ distance of each cell's points to their nearest sample. (The largest radius with
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import time
 from typing import NamedTuple
 
@@ -66,6 +65,7 @@ from scipy.spatial import cKDTree
 from . import _frame, _manifold, _repair
 from . import _kernels as K
 from . import _refine as _R
+from ._kdpack import flatten
 from ._rdt import facets as _facets
 from ._validate import check_inside, check_surface, ram_bytes
 from .poisson import PoissonDisk, _host_cells
@@ -179,7 +179,7 @@ def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarr
         return np.full(radii.shape, radii[0] * _REACH), True
     tree = cKDTree(pts)
     rho = radii.copy()
-    counts, flat = _flatten(tree.query_ball_point(pts, 2.0 * radii, workers=-1))
+    counts, flat = flatten(tree.query_ball_point(pts, 2.0 * radii, workers=-1))
     np.maximum.at(rho, flat, np.repeat(radii, counts))
     host = _host_cells(surf)  # the valid cells, as the sampler copied them
     centre, half = host.org + 0.5 * host.size, 0.5 * np.linalg.norm(host.size, axis=1)
@@ -195,7 +195,7 @@ def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarr
     cols = near[rows, col]
     if more.any():
         idx = np.flatnonzero(more)
-        counts, flat = _flatten(tree.query_ball_point(centre[idx], reach[idx], workers=-1))
+        counts, flat = flatten(tree.query_ball_point(centre[idx], reach[idx], workers=-1))
         rows = np.concatenate([rows, np.repeat(idx, counts)])
         cols = np.concatenate([cols, flat])
     cap = np.zeros_like(rho)
@@ -206,12 +206,6 @@ def _reach(pd: PoissonDisk, pts: np.ndarray, surf: Isosurface) -> tuple[np.ndarr
         ok = d <= bound[rows] + half[rows]
         np.maximum.at(rho, cols[ok], bound[rows[ok]])
     return np.minimum(rho, cap) * _REACH, False
-
-
-def _flatten(lists) -> tuple[np.ndarray, np.ndarray]:
-    """The lengths of ``lists`` and their items in one array (k-d tree ball queries)."""
-    counts = np.fromiter(map(len, lists), np.int64, len(lists))
-    return counts, np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
 
 
 def restricted_delaunay(

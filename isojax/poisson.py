@@ -332,7 +332,8 @@ class _HostCells(NamedTuple):
     vals: np.ndarray  # (m, 8) corner values minus the level
     lo: np.ndarray | None  # (3,) the box of the cells (None without cells)
     hi: np.ndarray | None
-    regions: dict  # region table -> row of the valid cells of each region; ("blocks", b) -> blocks
+    regions: dict  # region table -> row of the valid cells of each region
+    blocks: dict  # b -> the voxels in blocks of b^3 (_grid.voxel_blocks)
     one_size: bool  # all cells have one size
 
 
@@ -350,7 +351,7 @@ def _host_cells(surf: Isosurface) -> _HostCells:
         lo = org.min(axis=0) if index.size else None
         hi = (org + size).max(axis=0) if index.size else None
         one = not index.size or bool(np.all(size == size[0]))
-        got = _HOST[surf] = _HostCells(index, org, size, vals, lo, hi, {}, one)
+        got = _HOST[surf] = _HostCells(index, org, size, vals, lo, hi, {}, {}, one)
     return got
 
 
@@ -470,10 +471,9 @@ def _prune_voxels(run: _Run, fr: Fragments) -> Fragments:
     b = min(1 << max(0, math.floor(math.log2(ratio))), _MAX_BLOCK)
     if b < 2:
         return _prune(run, fr)
-    key = ("blocks", b)
-    if key not in run.host.regions:
-        run.host.regions[key] = voxel_blocks(fr.org, fr.size, b)
-    return pack.prune_blocks(fr, run.host.regions[key])
+    if b not in run.host.blocks:
+        run.host.blocks[b] = voxel_blocks(fr.org, fr.size, b)
+    return pack.prune_blocks(fr, run.host.blocks[b])
 
 
 def _prune(run: _Run, fr: Fragments) -> Fragments:
@@ -632,6 +632,8 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
     reg = np.concatenate(reg_l)[:n]
     from scipy.spatial import cKDTree
 
+    from ._kdpack import flatten
+
     aligned = _frame.from_world(_frame.of(surf), pd.points)  # x is in the aligned frame
     tree = cKDTree(aligned)
     d, j = tree.query(x, k=1, workers=-1)
@@ -660,9 +662,8 @@ def coverage(key: jax.Array, pd: PoissonDisk, surf: Isosurface, n: int = 1_000_0
             i = bad[at : at + 4096]
             if ratio[i[0]] <= top:
                 break
-            near = tree.query_ball_point(x[i], np.maximum(rx[i], rmax), workers=-1)
-            owner = np.repeat(np.arange(i.size), [len(q) for q in near])
-            q = np.fromiter((k for row in near for k in row), np.int64, owner.size)
+            counts, q = flatten(tree.query_ball_point(x[i], np.maximum(rx[i], rmax), workers=-1))
+            owner = np.repeat(np.arange(i.size), counts)
             dq = np.linalg.norm(aligned[q] - x[i][owner], axis=1)
             exact = np.full(i.size, np.inf)
             np.minimum.at(exact, owner, dq / np.maximum(rx[i][owner], pd.radii[q]))
