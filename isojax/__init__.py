@@ -35,6 +35,7 @@ _LAZY = {
     "RemovedParts": ("islands", "RemovedParts"),
     "remove_small_parts": ("islands", "remove_small_parts"),
     "curvature_radius": ("sizing", "curvature_radius"),
+    "surface_topology": ("topology", "surface_topology"),
     "to_pyvista": ("_pyvista", "to_pyvista"),  # pyvista itself only inside the function
 }
 
@@ -95,6 +96,7 @@ __all__ = [
     "sample",
     "sample_with_normals",
     "scale",
+    "surface_topology",
     "to_pyvista",
     "triangle_quality",
 ]

@@ -21,7 +21,7 @@ import math
 import numba
 import numpy as np
 
-from . import _frame
+from . import _frame, _mc33
 from .surface import EmptySurfaceError, Isosurface
 
 __all__ = [
@@ -264,7 +264,10 @@ def _mesh_brick(ijk, vals, r, c, direction):
         )
     except RuntimeError:  # no vertex in this brick
         return None
-    return verts.astype(np.float64), faces.astype(np.int64), lo * r, arr
+    verts, faces = verts.astype(np.float64), faces.astype(np.int64)
+    # Lewiner's false tunnels in case 4, made two caps (isojax._mc33)
+    faces, _ = _mc33.fix_tunnels(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
+    return verts, faces, lo * r, arr
 
 
 def _weld_keys(g, lo_fine, arr, c, n_fine, n_interior):

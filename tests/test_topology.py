@@ -1,0 +1,196 @@
+"""The exact topology of the trilinear isosurface (isojax.topology) and marching cubes' case 4
+made exact (isojax._mc33), against brute force on fine grids."""
+
+import os
+
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+from skimage.measure import marching_cubes as skimage_mc
+from test_refine import topology
+
+import isojax
+from isojax import _mc33
+from isojax.topology import _EDGES, _FACES, _cubes
+
+DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
+
+
+def _fine(a, n):
+    """The trilinear interpolant of one cube's (8,) corners (corner 4 i + 2 j + k) on n^3 nodes."""
+    t = np.linspace(0.0, 1.0, n)
+    x, y, z = np.meshgrid(t, t, t, indexing="ij")
+    a = np.asarray(a, np.float64).reshape(2, 2, 2)
+    w = ((1 - x, x), (1 - y, y), (1 - z, z))
+    return sum(a[i, j, k] * w[0][i] * w[1][j] * w[2][k] for i in (0, 1) for j in (0, 1) for k in (0, 1))
+
+
+def _case4(rng, m):
+    """m random cubes whose two opposite corners have one sign and the six others the other."""
+    a = rng.uniform(0.05, 1.0, (m, 8)) * rng.choice([1.0, 30.0], (m, 1))
+    b = rng.integers(0, 8, m)
+    rows = np.arange(m)
+    a[rows, b] *= -rng.uniform(0.05, 3.0, m)
+    a[rows, 7 - b] *= -rng.uniform(0.05, 3.0, m)
+    flip = rng.random(m) < 0.5
+    a[flip] = -a[flip]
+    return a
+
+
+def test_case4_tunnel_test_equals_brute_force_and_skimage_does_not():
+    """The closed-form interior test says whether the two minority corners are joined exactly as
+    a flood fill of the interpolant on a 61^3 grid does; skimage's Lewiner marching cubes (a
+    tunnel band of 6 triangles against 2 caps) disagrees on some cubes (the control)."""
+    a = _case4(np.random.default_rng(0), 150)
+    assert _mc33.opposite_pair(a).all()
+    exact = _mc33.tunnel(a)
+    brute = np.array(
+        [ndi.label(_fine(c, 61) < 0 if (c < 0).sum() == 2 else _fine(c, 61) > 0)[1] == 1 for c in a]
+    )
+    np.testing.assert_array_equal(exact, brute)
+    assert 0 < exact.sum() < len(a)
+    sk = np.array([len(skimage_mc(c.reshape(2, 2, 2), 0.0)[1]) > 2 for c in a])
+    assert (sk & ~exact).sum() >= 10  # false tunnels
+    assert not (~sk & exact).any()  # skimage never misses a true one
+
+
+def test_fix_tunnels_leaves_two_caps_where_the_interpolant_has_them():
+    a = _case4(np.random.default_rng(1), 60)
+    exact = _mc33.tunnel(a)
+    fixed = 0
+    for c, tun in zip(a, exact, strict=True):
+        vals = c.reshape(2, 2, 2)
+        v, f, _, _ = skimage_mc(vals, 0.0)
+        f2, n = _mc33.fix_tunnels(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
+        fixed += n
+        assert len(f2) == (6 if tun else 2)
+        if not tun:  # two caps, wound as skimage winds a lone corner's cap of that sign
+            m = np.flatnonzero(c < 0 if (c < 0).sum() == 2 else c > 0)
+            corner = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in m], float)
+            lone = np.where(np.arange(8) == m[0], c[m[0]], -c[m[0]]).reshape(2, 2, 2)
+            lv, lf, _, _ = skimage_mc(lone, 0.0)
+            tri = lv[lf[0]]
+            want = np.sign(np.cross(tri[1] - tri[0], tri[2] - tri[0]) @ (corner[0] - tri.mean(0)))
+            for t in f2:
+                p = v[t]
+                near = corner[np.argmin(np.linalg.norm(corner - p.mean(0), axis=1))]
+                assert np.sign(np.cross(p[1] - p[0], p[2] - p[0]) @ (near - p.mean(0))) == want
+    assert fixed == sum(len(skimage_mc(c.reshape(2, 2, 2), 0.0)[1]) > 2 for c in a[~exact]) > 0
+
+
+def test_cube_components_equal_brute_force():
+    """Per cube, the slice sweep's components of {F < c} and {F > c} (as corner sets) are those a
+    flood fill finds on a 61^3 grid, for random cubes of every sign pattern; counting only the
+    components on the cube's boundary (no interior joins) misses some (the control)."""
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(400, 8)) * rng.choice([1.0, 10.0], (400, 1))
+    a = a[(a < 0).any(1) & (a > 0).any(1)]
+    _, roots = _cubes(a, _EDGES, _FACES)
+    boundary_only = 0
+    for c, rt in zip(a, roots, strict=True):
+        f = _fine(c, 61)
+        got = len(set(rt.tolist()))
+        lab_n, nn = ndi.label(f < 0)
+        lab_p, np_ = ndi.label(f > 0)
+        assert got == nn + np_, c
+        # the corner sets too: corners in one class iff one flood component
+        corner_lab = [
+            (lab_n if c[n] < 0 else lab_p)[(n >> 2) * 60, ((n >> 1) & 1) * 60, (n & 1) * 60]
+            * (1 if c[n] < 0 else -1)
+            for n in range(8)
+        ]
+        for u in range(8):
+            for v in range(8):
+                assert (rt[u] == rt[v]) == (corner_lab[u] == corner_lab[v])
+        boundary_only += _boundary_classes(c) != got
+    assert boundary_only > 0
+
+
+def _boundary_classes(c):
+    """Sign-set components of a cube counted on its boundary only (edges and face saddles)."""
+    parent = list(range(8))
+
+    def root(a):
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    for u, v in _EDGES:
+        if (c[u] < 0) == (c[v] < 0):
+            parent[root(u)] = root(v)
+    for a, b, cc, d in _FACES:
+        if (c[a] < 0) == (c[d] < 0) != (c[b] < 0) == (c[cc] < 0):
+            u, v = (a, d) if c[a] * c[d] - c[b] * c[cc] > 0 else (b, cc)
+            parent[root(u)] = root(v)
+    return len({root(n) for n in range(8)})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_surface_topology_equals_refined_marching_cubes(seed):
+    """On smooth random fields: the exact count equals marching cubes' (case 4 fixed) at 1 and 2
+    fine cells per voxel (the interpolant is the same at every refinement)."""
+    g = ndi.gaussian_filter(np.random.default_rng(seed).normal(size=(36, 36, 36)), 2.0)
+    g[[0, -1]] = g[:, [0, -1]] = g[:, :, [0, -1]] = 1.0
+    surf = isojax.isosurface(isojax.Volume(g, spacing=1.0), 0.0)
+    want = isojax.surface_topology(g, 0.0)
+    for k in (1, 2):
+        m = isojax.marching_cubes(surf, refine=k)
+        assert topology(np.asarray(m.faces), len(m.vertices)) == want
+
+
+def test_torus_and_two_spheres():
+    x = np.linspace(-1, 1, 30)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    torus = (np.hypot(X, Y) - 0.5) ** 2 + Z**2 - 0.15**2
+    assert isojax.surface_topology(torus, 0.0) == (1, 0)
+    balls = np.minimum(np.linalg.norm(np.stack([X - 0.5, Y, Z]), axis=0),
+                       np.linalg.norm(np.stack([X + 0.5, Y, Z]), axis=0)) - 0.3  # fmt: skip
+    assert isojax.surface_topology(balls, 0.0) == (2, 4)
+    assert isojax.surface_topology(-balls, 0.0) == (2, 4)  # the sign does not matter
+
+
+def test_surface_topology_rejects_bad_input():
+    x = np.linspace(-1, 1, 12)
+    X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
+    r = np.sqrt(X**2 + Y**2 + Z**2)
+    with pytest.raises(ValueError, match="equal the level"):
+        isojax.surface_topology(np.round(r * 4), 2.0)
+    with pytest.raises(ValueError, match="border"):
+        isojax.surface_topology(X, 0.01)
+    with pytest.raises(ValueError, match="3-D"):
+        isojax.surface_topology(np.zeros((4, 4)), 0.5)
+    with pytest.raises(ValueError, match="finite"):
+        isojax.surface_topology(np.full((4, 4, 4), np.nan), 0.5)
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "headsq.nrrd")), reason="no data")
+def test_headsq_topology_where_skimage_is_wrong():
+    """headsq at 500.5, closed: skimage's marching cubes makes 13 false case-4 tunnels (fewer
+    components, a lower Euler characteristic); the exact count agrees with isojax's marching
+    cubes at 1 and 2 fine cells per voxel, and brute force confirms one of the cubes."""
+    import nrrd
+
+    v, _ = nrrd.read(os.path.join(DATA, "headsq.nrrd"))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 500.5, inside="above", width=2)
+    f = np.asarray(vol.values, np.float64) - 500.5
+    exact = isojax.surface_topology(f, 0.0)
+    sv, sf, _, _ = skimage_mc(f, 0.0)
+    import trimesh
+
+    m = trimesh.Trimesh(sv, sf, process=False)
+    m.merge_vertices()
+    assert topology(np.asarray(m.faces), len(m.vertices)) != exact  # skimage: 32, chi 4
+    surf = isojax.isosurface(vol, 500.5)
+    for k in (1, 2):
+        mc = isojax.marching_cubes(surf, refine=k, inside="above")
+        assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
+    cells = np.stack(
+        [f[i : f.shape[0] - 1 + i, j : f.shape[1] - 1 + j, k : f.shape[2] - 1 + k]
+         for i in (0, 1) for j in (0, 1) for k in (0, 1)], -1)  # fmt: skip
+    c = cells.reshape(-1, 8)
+    pick = np.flatnonzero(_mc33.opposite_pair(c))
+    false = pick[~_mc33.tunnel(c[pick])]
+    wrong = [q for q in false if len(skimage_mc(c[q].reshape(2, 2, 2), 0.0)[1]) > 2]
+    assert len(wrong) == 13
+    q = c[wrong[0]]
+    assert ndi.label(_fine(q, 121) < 0 if (q < 0).sum() == 2 else _fine(q, 121) > 0)[1] == 2
