@@ -35,8 +35,9 @@ same interpolant refined 4x per cell edge (2x or 1x where that would exceed
 and RMS distances in % of the reference's bounding-box diagonal, % of triangles with an
 angle below 30 deg, % of vertices of valence 5-7, plus the topology counts: boundary and
 non-manifold edges, watertight (trimesh ``is_watertight`` and ``is_winding_consistent``),
-and the Euler characteristic and components next to marching cubes' (the MC row, whose
-Lewiner MC33 cases resolve the trilinear interpolant's ambiguous faces).
+and the Euler characteristic and components next to the trilinear surface's own, counted
+exactly by ``isojax.surface_topology`` (the MC row is scikit-image's marching cubes, whose
+MC33 interior test makes false tunnels on the CT scans: docs/design.md §7).
 
 Usage::
 
@@ -106,8 +107,8 @@ COLUMNS = [
     ("meshing s", "meshing_s"),
     ("bnd/nm edges", ("boundary_edges", "non_manifold_edges")),
     ("watertight", "watertight"),
-    ("χ (MC)", ("euler", "mc_euler")),
-    ("comps (MC)", ("components", "mc_components")),
+    ("χ (exact)", ("euler", "ref_euler")),
+    ("comps (exact)", ("components", "ref_components")),
     ("inserted", "inserted"),
 ]
 
@@ -297,7 +298,7 @@ def fmt(key, row):
             return "–"
         if isinstance(x, bool):
             return "yes" if x else "no"
-        if k in ("vertices", "boundary_edges", "non_manifold_edges", "euler", "mc_euler"):
+        if k in ("vertices", "boundary_edges", "non_manifold_edges", "euler", "ref_euler"):
             return f"{int(x):,}" if k == "vertices" else str(int(x))
         if k.startswith(("q1", "q2")):
             return f"{x:.4f}" if x < 0.01 else f"{x:.3f}"
@@ -307,7 +308,7 @@ def fmt(key, row):
             return f"{x:.3f}"
         if k in ("pct_angle_below_30", "v567"):
             return f"{x:.2f}" if k == "pct_angle_below_30" else f"{x:.1f}"
-        if k in ("components", "mc_components", "inserted"):
+        if k in ("components", "ref_components", "inserted"):
             return f"{int(x):,}"
         return f"{x:.3g}"
 
@@ -342,8 +343,8 @@ CSV_KEYS = [
     "non_manifold_edges",
     "euler",
     "components",
-    "mc_euler",
-    "mc_components",
+    "ref_euler",
+    "ref_components",
     "watertight",
     "inserted",
     "certified",
@@ -374,10 +375,16 @@ def run_input(name, args, rows, notes):
     key = jax.random.key(args.seed)
     done = []
 
+    try:  # the topology to match: the trilinear surface's, exact
+        comps, euler = isojax.surface_topology(np.asarray(vol.values), level)
+    except ValueError as e:  # a voxel on the level, or a surface at the border
+        print(f"  no exact topology: {e}")
+        comps = euler = math.nan
+    print(f"  exact topology: {comps} components, Euler characteristic {euler}")
+
     def add(method, mesh, extra):
         row = measure(method, mesh, extra, ref, refine, name, args.samples, args.seed)
-        if done:  # marching cubes (Lewiner's MC33) is the topology to match
-            row.update(mc_euler=done[0]["euler"], mc_components=done[0]["components"])
+        row.update(ref_euler=euler, ref_components=comps)
         rows.append(row)
         done.append(row)
         print("  " + " | ".join(f"{c} {fmt(k, row)}" for c, k in COLUMNS[1:]), flush=True)

@@ -27,7 +27,7 @@ it. :func:`surface_topology` computes the components and the Euler characteristi
   each of its components separates), and the sign sets' components come from the
   grid's edges joined by each cube's corner sets.
 
-The level must not equal a grid value (integer data: use an x.5 level, DESIGN §10), and the
+The level must not equal a grid value (integer data: use an x.5 level, docs/design.md §10), and the
 surface must not reach the volume's border (close it with :func:`isojax.close_surface`).
 """
 
@@ -246,7 +246,9 @@ def surface_topology(values, level) -> tuple[int, int]:
     node = ijk[:, None, :] + off[None]
     corners = d[node[..., 0], node[..., 1], node[..., 2]]
     disks, roots = _cubes(np.ascontiguousarray(corners), _EDGES, _FACES)
-    crossed = sum(int((s[1:] != s[:-1]).sum()) for s in (neg, neg.swapaxes(0, 1), neg.swapaxes(0, 2)))
+    crossed = sum(
+        int((s[1:] != s[:-1]).sum()) for s in (neg, np.moveaxis(neg, 1, 0), np.moveaxis(neg, 2, 0))
+    )
     euler = int(disks.sum()) - crossed
     # components of each sign set: the grid's edges, joined by each cube's corner classes
     lin = np.ravel_multi_index(tuple(node.reshape(-1, 3).T), f.shape).reshape(-1, 8)

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from skimage.measure import marching_cubes
 
 import isojax
 from isojax import _refine, _repair, delaunay
@@ -43,11 +42,10 @@ def topology(faces, nv):
     )
 
 
-def mc_topology(vol, level):
-    v, f, _, _ = marching_cubes(np.asarray(vol.values, np.float64), level)
-    m = trimesh.Trimesh(v, f, process=False)
-    m.merge_vertices()
-    return topology(np.asarray(m.faces), len(m.vertices))
+def true_topology(vol, level):
+    """(components, Euler characteristic) of the trilinear surface itself (exact; skimage's
+    marching cubes makes false tunnels on CT, tests/test_topology.py)."""
+    return isojax.surface_topology(vol.values, level)
 
 
 def exact(mesh, vol, level):
@@ -59,7 +57,7 @@ def exact(mesh, vol, level):
         and md["isolated_vertices"] == 0
         and mesh.is_watertight
         and mesh.is_winding_consistent
-        and topology(mesh.faces, len(mesh.vertices)) == mc_topology(vol, level)
+        and topology(mesh.faces, len(mesh.vertices)) == true_topology(vol, level)
     )
 
 
@@ -118,7 +116,7 @@ def test_random_field_certified_with_marching_cubes_topology():
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.02)
     plain = isojax.restricted_delaunay(pd, surf, refine=False, repair=False)
     assert not exact(plain, vol, 0.0)  # negative control: the same checks fail unrefined
-    assert topology(plain.faces, len(plain.vertices)) != mc_topology(vol, 0.0)
+    assert topology(plain.faces, len(plain.vertices)) != true_topology(vol, 0.0)
     mesh = isojax.restricted_delaunay(pd, surf, refine=True)
     md = mesh.metadata
     assert md["violations"]["topology"] >= 1  # found in the plain mesh ...
@@ -373,7 +371,7 @@ def test_remove_small_parts():
     assert clean.values[13, 13, 13] < 50.5 and clean.values[5, 5, 5] > 50.5
     changed = clean.values != v
     assert changed.sum() == 2
-    assert mc_topology(clean, 50.5) == (1, 2) and mc_topology(vol, 50.5) == (3, 6)
+    assert true_topology(clean, 50.5) == (1, 2) and true_topology(vol, 50.5) == (3, 6)
     # min_size 0 changes nothing; the background is never removed
     same, info0 = isojax.remove_small_parts(vol, 50.5, 0, inside="above")
     assert np.array_equal(same.values, v) and info0.voxels == 0
@@ -413,7 +411,7 @@ def test_headsq_closed_exact(key):
     mesh = isojax.restricted_delaunay(pd, surf, inside="above", refine=True, max_points=2000)
     md = mesh.metadata
     assert _tbp(md) <= sum(md["violations"][k] for k in _refine.KINDS)
-    assert md["probe_components"] == mc_topology(vol, level)[0]
+    assert md["probe_components"] == true_topology(vol, level)[0]
     # every face not made by a repair has its surface ball's centre on the surface
     assert md["repaired"].any() and not md["repaired"].all()
     assert _Cells(surf).residual(md["crossings"][~md["repaired"]]).max() < 1e-6

@@ -22,7 +22,8 @@ def _fine(a, n):
     x, y, z = np.meshgrid(t, t, t, indexing="ij")
     a = np.asarray(a, np.float64).reshape(2, 2, 2)
     w = ((1 - x, x), (1 - y, y), (1 - z, z))
-    return sum(a[i, j, k] * w[0][i] * w[1][j] * w[2][k] for i in (0, 1) for j in (0, 1) for k in (0, 1))
+    corners = [(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    return sum(a[i, j, k] * w[0][i] * w[1][j] * w[2][k] for i, j, k in corners)
 
 
 def _case4(rng, m):
