@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 # corner n of a cube is (n >> 2, (n >> 1) & 1, n & 1): the order of the (2, 2, 2) block
-_OFFSETS = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
+OFFSETS = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
 
 
 def opposite_pair(corners: np.ndarray) -> np.ndarray:
@@ -69,7 +69,7 @@ def tunnel(corners: np.ndarray) -> np.ndarray:
 def _gradient(f: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Gradient of the trilinear interpolant of one cube's (8,) corners at local point p."""
     g = np.zeros(3)
-    for n, (i, j, k) in enumerate(_OFFSETS):
+    for n, (i, j, k) in enumerate(OFFSETS):
         w = np.array([p[0] if i else 1 - p[0], p[1] if j else 1 - p[1], p[2] if k else 1 - p[2]])
         s = np.array([1.0 if i else -1.0, 1.0 if j else -1.0, 1.0 if k else -1.0])
         g += f[n] * s * np.array([w[1] * w[2], w[0] * w[2], w[0] * w[1]])
@@ -83,7 +83,7 @@ def fix_tunnels(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: n
     the lower corners of the cubes it meshed; ``verts``, ``faces``: its output (array index
     units). Returns ``(faces, fixed)``, ``fixed`` the number of cubes changed.
     """
-    corners = vals[tuple((cubes[:, None, :] + _OFFSETS[None]).transpose(2, 0, 1))]
+    corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
     pick = opposite_pair(corners)
     if not pick.any():
         return faces, 0
@@ -108,7 +108,7 @@ def fix_tunnels(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: n
         local = verts[ids] - cubes[q]
         f = corners[q]
         minority = f < 0 if (f < 0).sum() == 2 else f > 0
-        m0, m1 = _OFFSETS[np.flatnonzero(minority)]
+        m0, m1 = OFFSETS[np.flatnonzero(minority)]
         near0 = np.linalg.norm(local - m0, axis=1) < np.linalg.norm(local - m1, axis=1)
         if ids.size != 6 or near0.sum() != 3:
             continue  # not the six-vertex band of case 4.1.2: leave it

@@ -107,7 +107,9 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     The fine-node values are the trilinear interpolant of each boundary cell's 8 corners
     (float64), so the mesh approximates the *same* surface the samplers see, with an
     O((h / refine)^2) error; ``refine=1`` is ordinary marching cubes (Lewiner, skimage) of the
-    voxels. Only boundary cells hold a surface, and only they are processed: the cells are
+    voxels, except that each cube with two opposite corners of one sign is decided exactly
+    (skimage makes false tunnels there: :mod:`isojax._mc33`). Only boundary cells hold a
+    surface, and only they are processed: the cells are
     grouped in bricks of about ``64 / refine`` cells per edge, each brick is meshed by
     :func:`skimage.measure.marching_cubes` with a mask of its boundary cells, and the vertices
     are welded across bricks by the fine-grid edge they lie on (positions recomputed in float64

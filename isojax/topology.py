@@ -39,6 +39,8 @@ from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ._mc33 import OFFSETS
+
 __all__ = ["surface_topology"]
 
 # corner n = (i, j, k) with n = 4 i + 2 j + k; the slices are along k
@@ -49,7 +51,6 @@ _EDGES = np.array(
 _FACES = np.array(
     [(0, 2, 4, 6), (1, 3, 5, 7), (0, 1, 4, 5), (2, 3, 6, 7), (0, 1, 2, 3), (4, 5, 6, 7)]
 )
-_VERTICAL = np.array([(0, 1), (4, 5), (2, 3), (6, 7)])  # A, B, C, D of the slices along k
 
 
 @numba.njit(cache=True, inline="always")
@@ -198,8 +199,10 @@ def surface_topology(values, level) -> tuple[int, int]:
 
     Parameters
     ----------
-    values : array_like
-        (nx, ny, nz) voxel values (any real dtype; compared in float64).
+    values : array_like or Volume
+        (nx, ny, nz) voxel values (any real dtype; compared in float64), or an
+        :class:`isojax.Volume` (its values: the topology does not depend on spacing or
+        orientation).
     level : float
         The level ``c``. No voxel may equal it, and the surface must not reach the border.
 
@@ -216,7 +219,9 @@ def surface_topology(values, level) -> tuple[int, int]:
     >>> isojax.surface_topology(torus, 0.0)
     (1, 0)
     """
-    f = np.asarray(values, np.float64)
+    from .volume import Volume
+
+    f = np.asarray(values.values if isinstance(values, Volume) else values, np.float64)
     if f.ndim != 3 or min(f.shape) < 2:
         raise ValueError(f"values must be a 3-D array of at least 2 per axis, got shape {f.shape}")
     c = float(level)
@@ -234,16 +239,14 @@ def surface_topology(values, level) -> tuple[int, int]:
     )
     if border.any() and not border.all():
         raise ValueError("the surface reaches the volume's border: close it first (close_surface)")
-    sl = [(slice(0, -1), slice(1, None))] * 3
+    nx, ny, nz = neg.shape
     cube_neg = np.stack(
-        [neg[sl[0][i], sl[1][j], sl[2][k]] for i in (0, 1) for j in (0, 1) for k in (0, 1)], -1
+        [neg[i : nx - 1 + i, j : ny - 1 + j, k : nz - 1 + k] for i, j, k in OFFSETS], -1
     )
-    mixed = cube_neg.any(-1) & ~cube_neg.all(-1)
-    ijk = np.argwhere(mixed)
+    ijk = np.argwhere(cube_neg.any(-1) & ~cube_neg.all(-1))
     if ijk.shape[0] == 0:
         return 0, 0
-    off = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
-    node = ijk[:, None, :] + off[None]
+    node = ijk[:, None, :] + OFFSETS[None]
     corners = d[node[..., 0], node[..., 1], node[..., 2]]
     disks, roots = _cubes(np.ascontiguousarray(corners), _EDGES, _FACES)
     crossed = sum(
@@ -252,13 +255,12 @@ def surface_topology(values, level) -> tuple[int, int]:
     euler = int(disks.sum()) - crossed
     # components of each sign set: the grid's edges, joined by each cube's corner classes
     lin = np.ravel_multi_index(tuple(node.reshape(-1, 3).T), f.shape).reshape(-1, 8)
+    keep = roots != np.arange(8)[None, :]  # a corner joined to a smaller corner of its class
+    here, there = lin[keep], np.take_along_axis(lin, roots, axis=1)[keep]
     comps = 0
     for sign in (neg, ~neg):
         lab, n = ndi.label(sign)  # 6-connected: along grid edges
-        rows = np.arange(8)[None, :].repeat(len(ijk), 0)
-        keep = roots != rows  # corner joined to a smaller corner of its class
-        a = lab.ravel()[lin[keep]]
-        b = lab.ravel()[np.take_along_axis(lin, roots, axis=1)[keep]]
+        a, b = lab.ravel()[here], lab.ravel()[there]
         ok = (a > 0) & (b > 0)
         g = coo_matrix((np.ones(int(ok.sum())), (a[ok] - 1, b[ok] - 1)), shape=(n, n))
         comps += connected_components(g, directed=False)[0]

@@ -148,6 +148,7 @@ def test_torus_and_two_spheres():
                        np.linalg.norm(np.stack([X + 0.5, Y, Z]), axis=0)) - 0.3  # fmt: skip
     assert isojax.surface_topology(balls, 0.0) == (2, 4)
     assert isojax.surface_topology(-balls, 0.0) == (2, 4)  # the sign does not matter
+    assert isojax.surface_topology(isojax.Volume(balls, spacing=0.1), 0.0) == (2, 4)
 
 
 def test_surface_topology_rejects_bad_input():
