@@ -1,13 +1,22 @@
-"""Marching cubes case 4 made exact for the trilinear interpolant (docs/design.md §7).
+"""Marching cubes' interiors made those of the trilinear interpolant (docs/design.md §7).
 
-In a cube whose two opposite corners have one sign and the other six the other, the
-trilinear surface is either two caps around those corners or one tunnel joining them
-(Chernyaev's MC33 cases 4.1.1 and 4.1.2). scikit-image's Lewiner marching cubes decides
-the interior wrongly here: on random such cubes it makes a tunnel in about one cube in
-five where the interpolant has two caps (it never misses a true tunnel). On the shared CT
-scans at x.5 levels that is 13 cubes of headsq, 78 of the CT bunny and 664 of the pelvis;
-each false tunnel joins two components or adds a handle. :func:`fix_tunnels` decides every
-such cube exactly and replaces a false tunnel's six triangles by the two caps.
+scikit-image's Lewiner marching cubes decides some cube interiors wrongly. :func:`fix`
+corrects, per brick of :func:`isojax.marching_cubes`, the two kinds found on the CT scans:
+
+- **Case 4** (two opposite corners of one sign, the other six of the other): the surface is
+  two caps or one tunnel (Chernyaev's MC33 cases 4.1.1 and 4.1.2). skimage makes a tunnel
+  in about one random such cube in five where the interpolant has two caps (it never misses
+  a true one): 13 cubes of headsq, 78 of the CT bunny and 664 of the pelvis at x.5 levels.
+  :func:`tunnel` decides it exactly (below), and a false tunnel's six triangles become the
+  two caps.
+- **A missed tunnel at an ambiguous face**: the cube holds one piece of Euler
+  characteristic 0 (an annulus, by :func:`isojax.topology.surface_topology`'s slice sweep)
+  where skimage made two disks (the bunny: 9 cubes, the pelvis: 118). Their boundary
+  cycles are joined by a band (:func:`_band`) that uses each boundary edge in its
+  direction, so the winding and the neighbouring cubes are unchanged.
+
+A change that would give an edge more than two triangles is not made. Left as skimage
+makes them: cubes where it merges two pieces into one (14 on the pelvis).
 
 The test (:func:`tunnel`). Flip the axes so that the minority corners are ``000`` and
 ``111``. In the slice ``z = t`` the interpolant is bilinear with corner values ``A(t)``,
@@ -24,8 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# corner n of a cube is (n >> 2, (n >> 1) & 1, n & 1): the order of the (2, 2, 2) block
-OFFSETS = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
+from .topology import EDGES, FACES, OFFSETS, _cubes
 
 
 def opposite_pair(corners: np.ndarray) -> np.ndarray:
@@ -76,31 +84,23 @@ def _gradient(f: np.ndarray, p: np.ndarray) -> np.ndarray:
     return g
 
 
-def fix_tunnels(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarray):
-    """Faces of a skimage mesh with every false case-4 tunnel replaced by two caps.
-
-    ``vals``: node values relative to the level (the array skimage meshed); ``cubes``: (m, 3)
-    the lower corners of the cubes it meshed; ``verts``, ``faces``: its output (array index
-    units). Returns ``(faces, fixed)``, ``fixed`` the number of cubes changed.
-    """
-    corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
-    pick = opposite_pair(corners)
-    if not pick.any():
-        return faces, 0
-    cubes, corners = cubes[pick], corners[pick]
-    false = ~tunnel(corners)
-    if not false.any():
-        return faces, 0
-    cubes, corners = cubes[false], corners[false]
-    shape = np.array(vals.shape, np.int64)
+def _by_cube(cubes, verts, faces, shape):
+    """Per cube (rows of ``cubes``): the faces whose centroid lies in it, as slices of an order."""
     key = np.ravel_multi_index(tuple(cubes.T), tuple(shape))
     cen = np.floor(verts[faces].mean(axis=1)).astype(np.int64)
     fkey = np.ravel_multi_index(tuple(np.clip(cen, 0, shape - 1).T), tuple(shape))
     order = np.argsort(fkey, kind="stable")
     lo = np.searchsorted(fkey[order], key)
     hi = np.searchsorted(fkey[order], key, side="right")
-    drop = np.zeros(faces.shape[0], bool)
-    caps = []
+    return order, lo, hi
+
+
+def _caps(corners, cubes, verts, faces, shape):
+    """Per false case-4 tunnel: (its six faces' rows, the two caps that replace them)."""
+    false = ~tunnel(corners)
+    cubes, corners = cubes[false], corners[false]
+    order, lo, hi = _by_cube(cubes, verts, faces, shape)
+    out = []
     for q in np.flatnonzero(hi - lo == 6):  # a tunnel band (two caps are two faces: right)
         band = order[lo[q] : hi[q]]
         fv = faces[band]
@@ -116,13 +116,146 @@ def fix_tunnels(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: n
         tri = verts[fv]
         nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         ref = np.sign(sum(nrm[i] @ _gradient(f, tri[i].mean(axis=0) - cubes[q]) for i in range(6)))
+        caps = []
         for group in (ids[near0], ids[~near0]):
             p = verts[group]
             n = np.cross(p[1] - p[0], p[2] - p[0])
             if np.sign(n @ _gradient(f, p.mean(axis=0) - cubes[q])) != ref:
                 group = group[::-1]
-            caps.append(group)
-        drop[band] = True
-    if not caps:
-        return faces, 0
-    return np.concatenate([faces[~drop], np.array(caps, faces.dtype)]), len(caps) // 2
+            caps.append(tuple(group))
+        out.append((band, caps))
+    return out
+
+
+def _cycle(tris):
+    """The directed boundary cycle of a disk of triangles (as its faces traverse it), or None."""
+    edges = {(int(a), int(b)) for t in tris for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    nxt = {a: b for a, b in edges if (b, a) not in edges}
+    if not nxt:
+        return None
+    cyc = [next(iter(nxt))]
+    while len(cyc) <= len(nxt):
+        v = nxt.get(cyc[-1])
+        if v is None:
+            return None
+        if v == cyc[0]:
+            return cyc if len(cyc) == len(nxt) else None
+        cyc.append(v)
+    return None
+
+
+def _band(a, b, pos):
+    """Triangles of the annulus between two directed cycles, each edge used in its direction.
+
+    ``pos``: the vertices in the cube's frame. ``a`` is walked forward and ``b`` backward from
+    its vertex nearest ``a[0]``; each step takes the shorter of the two new diagonals that
+    repeat none before. A diagonal between two vertices on one face of the cube lies in that
+    face, by the neighbouring cube's triangles: it is taken only where no other is (the
+    caller checks that it makes no edge of more than two triangles). None if no step is left.
+    """
+
+    def length(u, v):
+        p, q = pos[u], pos[v]
+        in_face = (((p == 0) & (q == 0)) | ((p == 1) & (q == 1))).any()
+        return float(np.linalg.norm(p - q)) + (10.0 if in_face else 0.0)
+
+    n, m = len(a), len(b)
+    j0 = int(np.argmin([length(a[0], v) for v in b]))
+    # the diagonal is (a[i % n], b[(j0 - k) % m]); one that recurs would repeat an edge
+    seen = {(0, 0)}
+    i = k = 0
+    tris = []
+    while i < n or k < m:
+        ai, ai1 = a[i % n], a[(i + 1) % n]
+        bj, bj1 = b[(j0 - k) % m], b[(j0 - k - 1) % m]
+        last = i + k + 1 == n + m
+        ok_a = i < n and (last or ((i + 1) % n, k % m) not in seen)
+        ok_b = k < m and (last or (i % n, (k + 1) % m) not in seen)
+        la = length(ai1, bj) if ok_a else np.inf
+        lb = length(ai, bj1) if ok_b else np.inf
+        if not (ok_a or ok_b):
+            return None
+        if ok_a and (la <= lb or not ok_b):
+            tris.append((ai, ai1, bj))
+            i += 1
+        else:
+            tris.append((bj1, bj, ai))
+            k += 1
+        seen.add((i % n, k % m))
+    return tris
+
+
+def _tubes(corners, cubes, verts, faces, shape):
+    """Per cube with an ambiguous face that holds one tunnel (one piece, Euler characteristic
+    0) where skimage made two disks: (their faces' rows, the band that joins them)."""
+    disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
+    pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
+    one = (pieces == 1) & (disks == 0)
+    cubes = cubes[one]
+    order, lo, hi = _by_cube(cubes, verts, faces, shape)
+    out = []
+    for q in range(cubes.shape[0]):
+        rows = order[lo[q] : hi[q]]
+        tris = faces[rows]
+        # skimage's pieces in the cube: faces joined by shared vertices
+        label = np.arange(len(tris))
+        for u in range(len(tris)):
+            for v in range(u):
+                if label[u] != label[v] and set(tris[u]) & set(tris[v]):
+                    label[label == label[u]] = label[v]
+        groups = [tris[label == g] for g in np.unique(label)]
+        if len(groups) != 2:
+            continue
+        loops = [_cycle(g) for g in groups]
+        if any(c is None for c in loops):
+            continue
+        band = _band(loops[0], loops[1], verts - cubes[q])
+        if band is not None:
+            out.append((rows, band))
+    return out
+
+
+def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarray):
+    """Faces of a skimage mesh with its interiors made those of the trilinear interpolant.
+
+    Each false case-4 tunnel becomes two caps; where a cube with an ambiguous face holds one
+    tunnel and skimage made two disks, they are joined by a band. ``vals``: node values
+    relative to the level (the array skimage meshed); ``cubes``: (m, 3) the lower corners of
+    the cubes it meshed; ``verts``, ``faces``: its output (array index units). Returns
+    ``(faces, fixed)``, ``fixed`` the number of cubes changed.
+    """
+    corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
+    shape = np.array(vals.shape, np.int64)
+    four = opposite_pair(corners)
+    neg = corners < 0
+    ambiguous = np.zeros(len(corners), bool)
+    for a, b, c, d in FACES:
+        ambiguous |= (neg[:, a] == neg[:, d]) & (neg[:, b] == neg[:, c]) & (neg[:, a] != neg[:, b])
+    cubes_fixed = []  # (rows dropped, faces added) per cube
+    for pick, repair in ((four, _caps), (ambiguous & ~four, _tubes)):
+        if pick.any():
+            cubes_fixed += repair(corners[pick], cubes[pick], verts, faces, shape)
+    keep = np.ones(faces.shape[0], bool)
+    while cubes_fixed:
+        keep[:] = True
+        for rows, _ in cubes_fixed:
+            keep[rows] = False
+        new = np.array([t for _, tris in cubes_fixed for t in tris], faces.dtype).reshape(-1, 3)
+        out = np.concatenate([faces[keep], new])
+        e = np.sort(out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        key = e[:, 0] * (verts.shape[0] + 1) + e[:, 1]
+        uniq, count = np.unique(key, return_counts=True)
+        bad = set(uniq[count > 2].tolist())
+        if not bad:
+            return out, len(cubes_fixed)
+        # leave as skimage made them the cubes whose new faces make such an edge
+        cubes_fixed = [
+            (rows, tris)
+            for rows, tris in cubes_fixed
+            if not any(
+                min(u, v) * (verts.shape[0] + 1) + max(u, v) in bad
+                for t in tris
+                for u, v in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+            )
+        ]
+    return faces, 0

@@ -27,7 +27,7 @@ Violations, per kind (the keys of ``mesh.metadata["violations"]``):
     a Voronoi cell that reaches a second connected component of the surface (a blob,
     or a sheet within ``r``, with no sample of its own): found with probe points, the
     exact edge crossings of the voxels, labelled by the components of the marching-cubes
-    mesh (:func:`isojax.marching_cubes`, whose case-4 cubes are decided exactly); a probe
+    mesh (:func:`isojax.marching_cubes`, whose cube interiors are the interpolant's); a probe
     of that component is inserted, and a component with no triangle of its own (a blob
     with fewer than four samples) gets at once the crossings of six axis rays from its
     centre (an octahedron: what a closed mesh of a small, possibly thin blob needs; no
@@ -37,10 +37,9 @@ Violations, per kind (the keys of ``mesh.metadata["violations"]``):
     a component of the surface whose mesh has the wrong topology (a lost handle or
     tunnel, a missed sheet, two pieces where there is one) although every local check
     passes. The surface's components and their Euler characteristics are those of the
-    marching-cubes mesh (:func:`isojax.marching_cubes`: exact on headsq; where
-    skimage misjudges a cube with an ambiguous face, 9 on the CT bunny, it is not, and
-    :func:`isojax.surface_topology` gives the totals; components cut by the volume's box
-    are not compared). Each
+    marching-cubes mesh (:func:`isojax.marching_cubes`, whose cube interiors are the
+    interpolant's: exact on headsq and the CT bunny, 5 handles off on the pelvis; components
+    cut by the volume's box are not compared). Each
     triangle belongs to the component of its vertices (their nearest probe); a triangle
     whose vertices lie on different components is a bridge, and its component counts as
     wrong too. Where a component is wrong, its restricted Voronoi cells are traced on

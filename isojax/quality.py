@@ -107,8 +107,8 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     The fine-node values are the trilinear interpolant of each boundary cell's 8 corners
     (float64), so the mesh approximates the *same* surface the samplers see, with an
     O((h / refine)^2) error; ``refine=1`` is ordinary marching cubes (Lewiner, skimage) of the
-    voxels, except that each cube with two opposite corners of one sign is decided exactly
-    (skimage makes false tunnels there: :mod:`isojax._mc33`). Only boundary cells hold a
+    voxels, except where skimage decides a cube's interior wrongly (false tunnels in case 4,
+    missed ones at ambiguous faces: corrected by :mod:`isojax._mc33`). Only boundary cells hold a
     surface, and only they are processed: the cells are
     grouped in bricks of about ``64 / refine`` cells per edge, each brick is meshed by
     :func:`skimage.measure.marching_cubes` with a mask of its boundary cells, and the vertices
@@ -267,8 +267,8 @@ def _mesh_brick(ijk, vals, r, c, direction):
     except RuntimeError:  # no vertex in this brick
         return None
     verts, faces = verts.astype(np.float64), faces.astype(np.int64)
-    # Lewiner's false tunnels in case 4, made two caps (isojax._mc33)
-    faces, _ = _mc33.fix_tunnels(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
+    # the cube interiors skimage decides wrongly, made the interpolant's (isojax._mc33)
+    faces, _ = _mc33.fix(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
     return verts, faces, lo * r, arr
 
 

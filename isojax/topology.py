@@ -39,16 +39,16 @@ from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ._mc33 import OFFSETS
-
 __all__ = ["surface_topology"]
 
 # corner n = (i, j, k) with n = 4 i + 2 j + k; the slices are along k
-_EDGES = np.array(
+EDGES = np.array(
     [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 )
+# corner n of a cube is (n >> 2, (n >> 1) & 1, n & 1): the order of the (2, 2, 2) block
+OFFSETS = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
 # faces as (A, B, C, D) with A, D and B, C the diagonals
-_FACES = np.array(
+FACES = np.array(
     [(0, 2, 4, 6), (1, 3, 5, 7), (0, 1, 4, 5), (2, 3, 6, 7), (0, 1, 2, 3), (4, 5, 6, 7)]
 )
 
@@ -248,7 +248,7 @@ def surface_topology(values, level) -> tuple[int, int]:
         return 0, 0
     node = ijk[:, None, :] + OFFSETS[None]
     corners = d[node[..., 0], node[..., 1], node[..., 2]]
-    disks, roots = _cubes(np.ascontiguousarray(corners), _EDGES, _FACES)
+    disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
     crossed = sum(
         int((s[1:] != s[:-1]).sum()) for s in (neg, np.moveaxis(neg, 1, 0), np.moveaxis(neg, 2, 0))
     )

@@ -5,13 +5,14 @@ import os
 
 import numpy as np
 import pytest
+import trimesh
 from scipy import ndimage as ndi
 from skimage.measure import marching_cubes as skimage_mc
 from test_refine import topology
 
 import isojax
 from isojax import _mc33
-from isojax.topology import _EDGES, _FACES, _cubes
+from isojax.topology import EDGES, FACES, _cubes
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
 
@@ -62,7 +63,7 @@ def test_fix_tunnels_leaves_two_caps_where_the_interpolant_has_them():
     for c, tun in zip(a, exact, strict=True):
         vals = c.reshape(2, 2, 2)
         v, f, _, _ = skimage_mc(vals, 0.0)
-        f2, n = _mc33.fix_tunnels(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
+        f2, n = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
         fixed += n
         assert len(f2) == (6 if tun else 2)
         if not tun:  # two caps, wound as skimage winds a lone corner's cap of that sign
@@ -79,6 +80,38 @@ def test_fix_tunnels_leaves_two_caps_where_the_interpolant_has_them():
     assert fixed == sum(len(skimage_mc(c.reshape(2, 2, 2), 0.0)[1]) > 2 for c in a[~exact]) > 0
 
 
+def test_missed_tunnels_become_one_band():
+    """Random cubes with an ambiguous face whose interpolant holds one tunnel (one piece, Euler
+    characteristic 0, by the slice sweep) where skimage makes two disks: after the fix the
+    cube's surface is one consistently wound annulus on the same boundary edges."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4000, 8))
+    disks, roots = _cubes(a, EDGES, FACES)
+    pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
+    found = 0
+    for c in a[(pieces == 1) & (disks == 0) & ~_mc33.opposite_pair(a)]:
+        vals = c.reshape(2, 2, 2)
+        v, f, _, _ = skimage_mc(vals, 0.0)
+        m = trimesh.Trimesh(v, f, process=False)
+        if len(m.split(only_watertight=False)) != 2:
+            continue  # skimage made the tunnel itself
+        found += 1
+        f2, n = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
+        assert n == 1
+        band = trimesh.Trimesh(v, f2, process=False)
+        assert len(band.split(only_watertight=False)) == 1
+        assert band.is_winding_consistent
+        assert len(band.vertices) - len(band.edges_unique) + len(band.faces) == 0
+
+        # the same boundary edges, in the same direction (what the neighbouring cubes meet)
+        def boundary(tris):
+            e = {(a, b) for t in tris for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+            return {x for x in e if x[::-1] not in e}
+
+        assert boundary(f2.tolist()) == boundary(f.tolist())
+    assert found >= 3
+
+
 def test_cube_components_equal_brute_force():
     """Per cube, the slice sweep's components of {F < c} and {F > c} (as corner sets) are those a
     flood fill finds on a 61^3 grid, for random cubes of every sign pattern; counting only the
@@ -86,7 +119,7 @@ def test_cube_components_equal_brute_force():
     rng = np.random.default_rng(2)
     a = rng.normal(size=(400, 8)) * rng.choice([1.0, 10.0], (400, 1))
     a = a[(a < 0).any(1) & (a > 0).any(1)]
-    _, roots = _cubes(a, _EDGES, _FACES)
+    _, roots = _cubes(a, EDGES, FACES)
     boundary_only = 0
     for c, rt in zip(a, roots, strict=True):
         f = _fine(c, 61)
@@ -116,10 +149,10 @@ def _boundary_classes(c):
             a = parent[a]
         return a
 
-    for u, v in _EDGES:
+    for u, v in EDGES:
         if (c[u] < 0) == (c[v] < 0):
             parent[root(u)] = root(v)
-    for a, b, cc, d in _FACES:
+    for a, b, cc, d in FACES:
         if (c[a] < 0) == (c[d] < 0) != (c[b] < 0) == (c[cc] < 0):
             u, v = (a, d) if c[a] * c[d] - c[b] * c[cc] > 0 else (b, cc)
             parent[root(u)] = root(v)
@@ -177,8 +210,6 @@ def test_headsq_topology_where_skimage_is_wrong():
     f = np.asarray(vol.values, np.float64) - 500.5
     exact = isojax.surface_topology(f, 0.0)
     sv, sf, _, _ = skimage_mc(f, 0.0)
-    import trimesh
-
     m = trimesh.Trimesh(sv, sf, process=False)
     m.merge_vertices()
     assert topology(np.asarray(m.faces), len(m.vertices)) != exact  # skimage: 32, chi 4
@@ -196,3 +227,22 @@ def test_headsq_topology_where_skimage_is_wrong():
     assert len(wrong) == 13
     q = c[wrong[0]]
     assert ndi.label(_fine(q, 121) < 0 if (q < 0).sum() == 2 else _fine(q, 121) > 0)[1] == 2
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "bunny_ct_half.nrrd")), reason="no data")
+def test_bunny_marching_cubes_has_the_exact_topology():
+    """The CT bunny at 1000.5, closed: skimage misses 9 tunnels at ambiguous faces and makes 78
+    false ones in case 4; isojax's marching cubes, with both fixed, is watertight, consistently
+    wound and of the exact count."""
+    import nrrd
+
+    v, _ = nrrd.read(os.path.join(DATA, "bunny_ct_half.nrrd"))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 1000.5, inside="above", width=2)
+    exact = isojax.surface_topology(vol, 1000.5)
+    sv, sf, _, _ = skimage_mc(np.asarray(vol.values, np.float64), 1000.5)
+    m = trimesh.Trimesh(sv, sf, process=False)
+    m.merge_vertices()
+    assert topology(np.asarray(m.faces), len(m.vertices)) != exact  # the control
+    mc = isojax.marching_cubes(isojax.isosurface(vol, 1000.5), refine=1, inside="above")
+    assert mc.is_watertight and mc.is_winding_consistent
+    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
