@@ -249,7 +249,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
         if not bad:
             return out, len(cubes_fixed)
         # leave as skimage made them the cubes whose new faces make such an edge
-        cubes_fixed = [
+        kept = [
             (rows, tris)
             for rows, tris in cubes_fixed
             if not any(
@@ -258,4 +258,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
                 for u, v in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
             )
         ]
+        if len(kept) == len(cubes_fixed):  # the edges were skimage's own: none of ours
+            return out, len(cubes_fixed)
+        cubes_fixed = kept
     return faces, 0

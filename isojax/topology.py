@@ -41,12 +41,12 @@ from scipy.sparse.csgraph import connected_components
 
 __all__ = ["surface_topology"]
 
-# corner n = (i, j, k) with n = 4 i + 2 j + k; the slices are along k
+# corner n of a cube is (i, j, k) = (n >> 2, (n >> 1) & 1, n & 1), the order of a (2, 2, 2)
+# block; the slices are along k
+OFFSETS = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
 EDGES = np.array(
     [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 )
-# corner n of a cube is (n >> 2, (n >> 1) & 1, n & 1): the order of the (2, 2, 2) block
-OFFSETS = np.array([(n >> 2, (n >> 1) & 1, n & 1) for n in range(8)])
 # faces as (A, B, C, D) with A, D and B, C the diagonals
 FACES = np.array(
     [(0, 2, 4, 6), (1, 3, 5, 7), (0, 1, 4, 5), (2, 3, 6, 7), (0, 1, 2, 3), (4, 5, 6, 7)]
