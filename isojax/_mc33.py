@@ -11,12 +11,12 @@ corrects, per brick of :func:`isojax.marching_cubes`, the two kinds found on the
   two caps.
 - **A missed tunnel at an ambiguous face**: the cube holds one piece of Euler
   characteristic 0 (an annulus, by :func:`isojax.topology.surface_topology`'s slice sweep)
-  where skimage made two disks (the bunny: 9 cubes, the pelvis: 118). Their boundary
+  where skimage made two disks (the bunny: 9 cubes, the pelvis: 116). Their boundary
   cycles are joined by a band (:func:`_band`) that uses each boundary edge in its
   direction, so the winding and the neighbouring cubes are unchanged.
 
 A change that would give an edge more than two triangles is not made. Left as skimage
-makes them: cubes where it merges two pieces into one (14 on the pelvis).
+makes them: cubes where it merges or splits pieces (4 on the pelvis).
 
 The test (:func:`tunnel`). Flip the axes so that the minority corners are ``000`` and
 ``111``. In the slice ``z = t`` the interpolant is bilinear with corner values ``A(t)``,

@@ -38,7 +38,7 @@ Violations, per kind (the keys of ``mesh.metadata["violations"]``):
     tunnel, a missed sheet, two pieces where there is one) although every local check
     passes. The surface's components and their Euler characteristics are those of the
     marching-cubes mesh (:func:`isojax.marching_cubes`, whose cube interiors are the
-    interpolant's: exact on headsq and the CT bunny, 5 handles off on the pelvis; components
+    interpolant's: exact on headsq and the CT bunny, one handle off on the pelvis; components
     cut by the volume's box are not compared). Each
     triangle belongs to the component of its vertices (their nearest probe); a triangle
     whose vertices lie on different components is a bridge, and its component counts as

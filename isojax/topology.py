@@ -33,6 +33,8 @@ surface must not reach the volume's border (close it with :func:`isojax.close_su
 
 from __future__ import annotations
 
+import warnings
+
 import numba
 import numpy as np
 from scipy import ndimage as ndi
@@ -194,6 +196,17 @@ def _cubes(corners, edges, faces):
     return disks, roots
 
 
+def _face_ties(corners: np.ndarray) -> int:
+    """How many (cube, face) pairs have an ambiguous face whose saddle is exactly the level."""
+    neg = corners < 0
+    ties = 0
+    for a, b, c, d in FACES:
+        amb = (neg[:, a] == neg[:, d]) & (neg[:, b] == neg[:, c]) & (neg[:, a] != neg[:, b])
+        g = corners[:, a] * corners[:, d] - corners[:, b] * corners[:, c]
+        ties += int((amb & (g == 0)).sum())
+    return ties
+
+
 def surface_topology(values, level) -> tuple[int, int]:
     """(components, Euler characteristic) of the trilinear isosurface ``F = level``.
 
@@ -205,6 +218,10 @@ def surface_topology(values, level) -> tuple[int, int]:
         orientation).
     level : float
         The level ``c``. No voxel may equal it, and the surface must not reach the border.
+        Where a face's saddle lies exactly on it (``A D = B C``: it happens in integer data
+        even at x.5 levels, e.g. 18.5 * 23.5 = 23.5 * 18.5 on the pelvis) the surface pinches
+        to a point and has no topology; the count is then that of the level raised by
+        ``1e-6`` of the smallest ``|F - c|`` (no voxel changes side), with a warning.
 
     Returns
     -------
@@ -248,6 +265,17 @@ def surface_topology(values, level) -> tuple[int, int]:
         return 0, 0
     node = ijk[:, None, :] + OFFSETS[None]
     corners = d[node[..., 0], node[..., 1], node[..., 2]]
+    ties = _face_ties(corners)
+    if ties:
+        # a face saddle exactly on the level: the surface pinches to a point there and has no
+        # topology; count it just above the level (no voxel changes side)
+        delta = 1e-6 * float(np.abs(d).min())
+        warnings.warn(
+            f"{ties} ambiguous cube faces have their saddle exactly on the level {c:g} (the "
+            f"surface pinches to a point there): counted at the level + {delta:.3g}",
+            stacklevel=2,
+        )
+        corners = corners - delta
     disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
     crossed = sum(
         int((s[1:] != s[:-1]).sum()) for s in (neg, np.moveaxis(neg, 1, 0), np.moveaxis(neg, 2, 0))

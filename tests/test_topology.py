@@ -184,6 +184,18 @@ def test_torus_and_two_spheres():
     assert isojax.surface_topology(isojax.Volume(balls, spacing=0.1), 0.0) == (2, 4)
 
 
+def test_a_face_saddle_on_the_level_is_counted_just_above_it():
+    """Two positive voxels diagonal on a face whose saddle is exactly the level (18.5 * 23.5 =
+    23.5 * 18.5): the surface pinches to a point. It is counted at the level just above, with
+    a warning: two blobs, as at level + 1e-3; just below they are one."""
+    v = np.full((6, 6, 6), -1000.0)
+    v[2, 2, 2], v[3, 3, 2], v[2, 3, 2], v[3, 2, 2] = 18.5, 23.5, -23.5, -18.5
+    with pytest.warns(UserWarning, match="saddle exactly on the level"):
+        at = isojax.surface_topology(v, 0.0)
+    assert at == isojax.surface_topology(v, 1e-3) == (2, 4)
+    assert isojax.surface_topology(v, -1e-3) == (1, 2)
+
+
 def test_surface_topology_rejects_bad_input():
     x = np.linspace(-1, 1, 12)
     X, Y, Z = np.meshgrid(x, x, x, indexing="ij")
