@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .topology import EDGES, FACES, OFFSETS, _cubes
+from .topology import EDGES, FACES, OFFSETS, _cubes, ambiguous_faces
 
 
 def opposite_pair(corners: np.ndarray) -> np.ndarray:
@@ -227,10 +227,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
     shape = np.array(vals.shape, np.int64)
     four = opposite_pair(corners)
-    neg = corners < 0
-    ambiguous = np.zeros(len(corners), bool)
-    for a, b, c, d in FACES:
-        ambiguous |= (neg[:, a] == neg[:, d]) & (neg[:, b] == neg[:, c]) & (neg[:, a] != neg[:, b])
+    ambiguous = ambiguous_faces(corners).any(axis=1)
     cubes_fixed = []  # (rows dropped, faces added) per cube
     for pick, repair in ((four, _caps), (ambiguous & ~four, _tubes)):
         if pick.any():

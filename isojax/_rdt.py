@@ -52,12 +52,10 @@ def _poly(p0, p1, p2, p3, s):
     return p0 + s * (p1 + s * (p2 + s * p3))
 
 
-@numba.njit(cache=True, nogil=True)
-def _knots(p0, p1, p2, p3, knots):
-    """``{0, critical points in (0, 1), 1}`` of the cubic, sorted; returns their count."""
-    knots[0] = 0.0
-    m = 1
-    a, b, c = 3.0 * p3, 2.0 * p2, p1
+@numba.njit(cache=True, nogil=True, inline="always")
+def roots01(a, b, c, out, m):
+    """Append the roots in (0, 1) of ``a t^2 + b t + c`` to ``out[m:]``, sorted and distinct
+    (a double root is left out); returns the new count."""
     if a != 0.0:
         disc = b * b - 4.0 * a * c
         if disc > 0.0:
@@ -68,16 +66,24 @@ def _knots(p0, p1, p2, p3, knots):
             if r1 > r2:
                 r1, r2 = r2, r1
             if 0.0 < r1 < 1.0:
-                knots[m] = r1
+                out[m] = r1
                 m += 1
             if 0.0 < r2 < 1.0 and r2 != r1:
-                knots[m] = r2
+                out[m] = r2
                 m += 1
     elif b != 0.0:
         r1 = -c / b
         if 0.0 < r1 < 1.0:
-            knots[m] = r1
+            out[m] = r1
             m += 1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _knots(p0, p1, p2, p3, knots):
+    """``{0, critical points in (0, 1), 1}`` of the cubic, sorted; returns their count."""
+    knots[0] = 0.0
+    m = roots01(3.0 * p3, 2.0 * p2, p1, knots, 1)
     knots[m] = 1.0
     return m + 1
 

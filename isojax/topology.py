@@ -41,6 +41,8 @@ from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ._rdt import roots01
+
 __all__ = ["surface_topology"]
 
 # corner n of a cube is (i, j, k) = (n >> 2, (n >> 1) & 1, n & 1), the order of a (2, 2, 2)
@@ -84,19 +86,7 @@ def _slice_joins(f, parent_out):
     qa = (a1 - a0) * (d1 - d0) - (b1 - b0) * (c1 - c0)
     qb = a0 * (d1 - d0) + d0 * (a1 - a0) - b0 * (c1 - c0) - c0 * (b1 - b0)
     qc = a0 * d0 - b0 * c0
-    if qa != 0.0:
-        disc = qb * qb - 4.0 * qa * qc
-        if disc > 0.0:
-            s = np.sqrt(disc)
-            for r in ((-qb - s) / (2.0 * qa), (-qb + s) / (2.0 * qa)):
-                if 0.0 < r < 1.0:
-                    raw[ne] = r
-                    ne += 1
-    elif qb != 0.0:
-        r = -qc / qb
-        if 0.0 < r < 1.0:
-            raw[ne] = r
-            ne += 1
+    ne = roots01(qa, qb, qc, raw, ne)
     # 0, the events in (0, 1) sorted and distinct (every interval has a positive length), 1
     ev = np.empty(ne + 2)
     ev[0] = 0.0
@@ -196,15 +186,18 @@ def _cubes(corners, edges, faces):
     return disks, roots
 
 
+def ambiguous_faces(corners: np.ndarray) -> np.ndarray:
+    """(m, 6) bool: the face's diagonals have one sign each, different (``corners``: (m, 8))."""
+    neg = corners[:, FACES] < 0  # (m, 6, 4): A, B, C, D
+    a, b, c, d = neg[..., 0], neg[..., 1], neg[..., 2], neg[..., 3]
+    return (a == d) & (b == c) & (a != b)
+
+
 def _face_ties(corners: np.ndarray) -> int:
     """How many (cube, face) pairs have an ambiguous face whose saddle is exactly the level."""
-    neg = corners < 0
-    ties = 0
-    for a, b, c, d in FACES:
-        amb = (neg[:, a] == neg[:, d]) & (neg[:, b] == neg[:, c]) & (neg[:, a] != neg[:, b])
-        g = corners[:, a] * corners[:, d] - corners[:, b] * corners[:, c]
-        ties += int((amb & (g == 0)).sum())
-    return ties
+    f = corners[:, FACES]
+    g = f[..., 0] * f[..., 3] - f[..., 1] * f[..., 2]
+    return int((ambiguous_faces(corners) & (g == 0)).sum())
 
 
 def surface_topology(values, level) -> tuple[int, int]:
