@@ -176,13 +176,22 @@ def run_mc(vol, level, inside):
 
 
 def run_mps(
-    key, vol, surf, inside, adaptive: bool, repeat: int, refine: bool = False, repair=False
+    key,
+    vol,
+    surf,
+    inside,
+    adaptive: bool,
+    repeat: int,
+    refine: bool = False,
+    repair=False,
+    exact=False,
 ):
     """Best of ``repeat`` runs (keys folded from ``key``): the first run of a shape also
     JIT-compiles, which the best of two leaves out. ``refine``: meshing includes the
     refinement to the topological ball property (one run: it is deterministic);
-    ``repair``: the repair to a closed 2-manifold (the library's default; off here, the
-    paper's plain construction, unless asked)."""
+    ``repair``: the repair to a closed 2-manifold (off here, the paper's plain construction,
+    unless asked); ``exact``: the library's default, the repaired mesh if it has marching
+    cubes' topology, else marching cubes contracted onto the samples."""
     best = None
     for i in range(repeat):
         k = jax.random.fold_in(key, i)
@@ -194,12 +203,17 @@ def run_mps(
         ts = time.perf_counter() - t0
         tm, mesh = timed(
             lambda pd=pd: isojax.restricted_delaunay(
-                pd, surf, inside=inside, refine=refine, repair=repair or refine
+                pd,
+                surf,
+                inside=inside,
+                refine=refine,
+                repair=repair or refine or exact,
+                exact=exact,
             )
         )
         if best is None or ts + tm < best[1]["sampling_s"] + best[1]["meshing_s"]:
             extra = {"sampling_s": ts, "meshing_s": tm, "maximal": bool(info.maximal)}
-            if refine:
+            if refine or exact:
                 md = mesh.metadata
                 extra.update(inserted=md["inserted"], certified=bool(md["certified"]))
             best = (mesh, extra)
@@ -394,9 +408,11 @@ def run_input(name, args, rows, notes):
     mps = done[-1]  # the paper's construction: its targets and the speed against CGAL
     add("MPS+repair", *run_mps(key, vol, surf, inside, False, args.repeat, repair=True))
     notes.append(
-        f"{name}: MPS+repair (the default) meshing {done[-1]['meshing_s']:.3g} s against "
+        f"{name}: MPS+repair (exact=False) meshing {done[-1]['meshing_s']:.3g} s against "
         f"{mps['meshing_s']:.3g} s plain; watertight {done[-1]['watertight']}"
     )
+    add("MPS default", *run_mps(key, vol, surf, inside, False, args.repeat, exact=True))
+    default_row = done[-1]
     if args.refine:
         add("MPS+refine", *run_mps(key, vol, surf, inside, False, 1, refine=True))
         ref_row = done[-1]
@@ -414,6 +430,12 @@ def run_input(name, args, rows, notes):
             add("CGAL", mesh, {k: v for k, v in extra.items() if k != "log"})
             cg = done[-1]
             ratio = mps["vertices_per_s"] / cg["vertices_per_s"]
+            total = default_row["sampling_s"] + default_row["meshing_s"]
+            notes.append(
+                f"{name}: MPS default {total:.1f} s (certified: {default_row['certified']}, "
+                f"{default_row['inserted']:,} extra vertices) vs CGAL {cg['meshing_s']:.1f} s "
+                f"({total / cg['meshing_s']:.2f}x)"
+            )
             if args.refine:
                 total = ref_row["sampling_s"] + ref_row["meshing_s"]
                 notes.append(

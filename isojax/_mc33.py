@@ -15,8 +15,11 @@ corrects, per brick of :func:`isojax.marching_cubes`, the two kinds found on the
   cycles are joined by a band (:func:`_band`) that uses each boundary edge in its
   direction, so the winding and the neighbouring cubes are unchanged.
 
-A change that would give an edge more than two triangles is not made. Left as skimage
-makes them: cubes where it merges or splits pieces (4 on the pelvis).
+A change that would give an edge more than two triangles is not made, nor a band that
+crosses itself (:func:`_embedded_band` tries every start; the bunny has 8 such cubes at
+``refine=1``, 1 at ``refine=2``, each two disks instead of an annulus, Euler characteristic
+2 too high: counted in ``marching_cubes(...).metadata["unembedded_tunnels"]``). Left as
+skimage makes them: cubes where it merges or splits pieces (4 on the pelvis).
 
 The test (:func:`tunnel`). Flip the axes so that the minority corners are ``000`` and
 ``111``. In the slice ``z = t`` the interpolant is bilinear with corner values ``A(t)``,
@@ -144,11 +147,11 @@ def _cycle(tris):
     return None
 
 
-def _band(a, b, pos):
+def _band(a, b, pos, j0):
     """Triangles of the annulus between two directed cycles, each edge used in its direction.
 
-    ``pos``: the vertices in the cube's frame. ``a`` is walked forward and ``b`` backward from
-    its vertex nearest ``a[0]``; each step takes the shorter of the two new diagonals that
+    ``pos``: the vertices in the cube's frame. ``a`` is walked forward from ``a[0]`` and ``b``
+    backward from ``b[j0]``; each step takes the shorter of the two new diagonals that
     repeat none before. A diagonal between two vertices on one face of the cube lies in that
     face, by the neighbouring cube's triangles: it is taken only where no other is (the
     caller checks that it makes no edge of more than two triangles). None if no step is left.
@@ -160,7 +163,6 @@ def _band(a, b, pos):
         return float(np.linalg.norm(p - q)) + (10.0 if in_face else 0.0)
 
     n, m = len(a), len(b)
-    j0 = int(np.argmin([length(a[0], v) for v in b]))
     # the diagonal is (a[i % n], b[(j0 - k) % m]); one that recurs would repeat an edge
     seen = {(0, 0)}
     i = k = 0
@@ -187,13 +189,15 @@ def _band(a, b, pos):
 
 def _tubes(corners, cubes, verts, faces, shape):
     """Per cube with an ambiguous face that holds one tunnel (one piece, Euler characteristic
-    0) where skimage made two disks: (their faces' rows, the band that joins them)."""
+    0) where skimage made two disks: (their faces' rows, the band that joins them); and the
+    number of such cubes where no band is embedded (left as two disks)."""
     disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
     pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
     one = (pieces == 1) & (disks == 0)
     cubes = cubes[one]
     order, lo, hi = _by_cube(cubes, verts, faces, shape)
     out = []
+    unembedded = 0
     for q in range(cubes.shape[0]):
         rows = order[lo[q] : hi[q]]
         tris = faces[rows]
@@ -209,10 +213,32 @@ def _tubes(corners, cubes, verts, faces, shape):
         loops = [_cycle(g) for g in groups]
         if any(c is None for c in loops):
             continue
-        band = _band(loops[0], loops[1], verts - cubes[q])
-        if band is not None:
+        band = _embedded_band(loops[0], loops[1], verts, cubes[q])
+        if band is None:
+            unembedded += 1
+        else:
             out.append((rows, band))
-    return out
+    return out, unembedded
+
+
+def _embedded_band(a, b, verts, cube):
+    """The shortest band (:func:`_band`, from each start on ``b``) of which no two triangles
+    cross or fold flat onto each other; None if every start gives a crossing."""
+    from ._embed import band_crosses
+
+    best, best_len = None, np.inf
+    for j0 in range(len(b)):
+        band = _band(a, b, verts - cube, j0)
+        if band is None:
+            continue
+        tris = np.array(band, np.int64)
+        if band_crosses(verts, tris):
+            continue
+        e = verts[tris] - verts[tris[:, [1, 2, 0]]]
+        total = float(np.linalg.norm(e, axis=2).sum())
+        if total < best_len:
+            best, best_len = band, total
+    return best
 
 
 def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarray):
@@ -222,16 +248,21 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     tunnel and skimage made two disks, they are joined by a band. ``vals``: node values
     relative to the level (the array skimage meshed); ``cubes``: (m, 3) the lower corners of
     the cubes it meshed; ``verts``, ``faces``: its output (array index units). Returns
-    ``(faces, fixed)``, ``fixed`` the number of cubes changed.
+    ``(faces, fixed, unembedded)``: ``fixed`` the number of cubes changed, ``unembedded``
+    the missed tunnels left as skimage made them because every band would cross itself.
     """
     corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
     shape = np.array(vals.shape, np.int64)
     four = opposite_pair(corners)
     ambiguous = ambiguous_faces(corners).any(axis=1)
     cubes_fixed = []  # (rows dropped, faces added) per cube
-    for pick, repair in ((four, _caps), (ambiguous & ~four, _tubes)):
-        if pick.any():
-            cubes_fixed += repair(corners[pick], cubes[pick], verts, faces, shape)
+    if four.any():
+        cubes_fixed += _caps(corners[four], cubes[four], verts, faces, shape)
+    pick = ambiguous & ~four
+    unembedded = 0
+    if pick.any():
+        tubes, unembedded = _tubes(corners[pick], cubes[pick], verts, faces, shape)
+        cubes_fixed += tubes
     keep = np.ones(faces.shape[0], bool)
     while cubes_fixed:
         keep[:] = True
@@ -244,7 +275,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
         uniq, count = np.unique(key, return_counts=True)
         bad = set(uniq[count > 2].tolist())
         if not bad:
-            return out, len(cubes_fixed)
+            return out, len(cubes_fixed), unembedded
         # leave as skimage made them the cubes whose new faces make such an edge
         kept = [
             (rows, tris)
@@ -256,6 +287,6 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
             )
         ]
         if len(kept) == len(cubes_fixed):  # the edges were skimage's own: none of ours
-            return out, len(cubes_fixed)
+            return out, len(cubes_fixed), unembedded
         cubes_fixed = kept
-    return faces, 0
+    return faces, 0, unembedded

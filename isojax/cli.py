@@ -12,7 +12,7 @@
                   [--seed S] [--spacing SX SY SZ] [--space ras|lps]
                   -o OUT.(npz|ply|xyz|vtp) [--quiet]
     isojax mesh   VOLUME [--level C] -r R [--adaptive [--lam L] [--grade G]] [--close]
-                  [--min-size N] [--refine] [--no-repair]
+                  [--min-size N] [--refine] [--no-repair] [--no-exact]
                   [--inside auto|below|above] [--seed S] [--spacing SX SY SZ] [--space ras|lps]
                   -o OUT.(ply|obj|stl|off|vtk|vtp|vtu|msh|inp) [--quiet]
     isojax quality MESH [--reference VOLUME [--level C] [--refine K]] [--json] [-o OUT.json]
@@ -277,6 +277,10 @@ def _build_parser() -> argparse.ArgumentParser:
         help="the paper's plain restricted Delaunay mesh, without the default repair to a "
         "closed 2-manifold (moved Delaunay tetrahedra) of a closed surface",
     )
+    pm.add_argument(
+        "--no-exact", dest="exact", action="store_false",
+        help="keep the repaired mesh if its topology is not marching cubes' (default: contract)",
+    )  # fmt: skip
     pm.add_argument(
         "-o",
         "--output",
@@ -613,7 +617,7 @@ def _cmd_mesh(args) -> int:
     if not args.quiet:
         print(f"meshing {len(pd)} samples ...", file=sys.stderr)
     mesh = isojax.restricted_delaunay(
-        pd, surf, inside=inside, refine=args.refine, repair=args.repair
+        pd, surf, inside=inside, refine=args.refine, repair=args.repair, exact=args.exact
     )
     to_space(factors, mesh=mesh)
     write_mesh(args.output, mesh, space)  # complete or absent (isojax._atomic)
@@ -637,8 +641,14 @@ def _cmd_mesh(args) -> int:
             + ("certified (a closed manifold with marching cubes' topology, every sample used)"
                if md["certified"] else f"NOT certified, violations left: {left}")
         )  # fmt: skip
+    contracted = md.get("method") == "contracted marching cubes"
+    if contracted:
+        ref, ok = md["reference"], "certified" if md["certified"] else "NOT certified"
+        print(f"marching cubes (x{ref['refine']}, {ref['components']} components, Euler "
+              f"{ref['euler']}) contracted onto the samples, {md['inserted']} of its vertices "
+              f"kept; {ok}")  # fmt: skip
     print(f"sampling {info.seconds:.3g} s, meshing {md['seconds']:.3g} s")
-    if md.get("moved_tetrahedra") or md.get("attached"):
+    if not contracted and (md.get("moved_tetrahedra") or md.get("attached")):
         print(
             f"repaired to a closed 2-manifold: {md['moved_tetrahedra']} Delaunay tetrahedra "
             f"moved, {md['attached']} samples attached ({int(md['repaired'].sum())} faces)"

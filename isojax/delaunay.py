@@ -215,6 +215,7 @@ def restricted_delaunay(
     inside: str = "auto",
     refine: bool = False,
     repair: bool = True,
+    exact: bool = True,
     max_points: int | None = None,
 ) -> trimesh.Trimesh:
     """Mesh Poisson-disk samples by the restricted Delaunay triangulation.
@@ -256,6 +257,16 @@ def restricted_delaunay(
         where the plain mesh was not a manifold the topology is the repair's: compare
         it with the surface's by ``refine``, whose ``certified`` judges the repaired
         mesh. ``refine=False, repair=False`` is the paper's plain construction.
+    exact : bool
+        On by default, for a closed surface and without ``refine``: the (repaired) mesh is
+        compared with :func:`isojax.marching_cubes` of the surface, of its exact topology
+        (docs/design.md §7). If it is not a closed manifold of that Euler characteristic
+        and number of components, with every sample in a triangle, the samples are meshed
+        instead by contracting the marching-cubes mesh onto them (:mod:`isojax._contract`:
+        edge collapses under the link condition, each checked to keep the mesh embedded,
+        then Delaunay flips): closed, embedded and of marching cubes' topology, whatever
+        the sampling density. Its faces are not restricted Delaunay (``repaired`` is True
+        for all) and its extra vertices are marching-cubes vertices (surface points).
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -277,6 +288,14 @@ def restricted_delaunay(
         (samples attached by a face split), ``moved_tetrahedra`` (moved by the edge
         repair; the faces they make are Delaunay but not restricted Delaunay) and
         ``certified`` (no violation left). Refinement does not yet certify every input.
+        With ``exact`` (closed surfaces): ``method`` (``"restricted Delaunay"`` or
+        ``"contracted marching cubes"``), ``reference`` (marching cubes' ``euler``,
+        ``components``, ``refine`` and ``unembedded_tunnels``: each leaves its Euler
+        characteristic 2 above the surface's), ``components``, and for a contracted mesh
+        ``inserted`` (its extra vertices, after the samples), ``unplaced`` (samples in no
+        triangle), ``embedded`` (no face crosses another, by an exact test of the whole
+        mesh) and ``certified`` (closed, manifold, embedded, every sample used, and the
+        reference's topology, with no unembedded tunnel).
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
@@ -327,12 +346,19 @@ def restricted_delaunay(
         fc, moved, attached = _made_manifold(pts, fc)
         report = dict(moved_tetrahedra=moved, attached=attached)
     faces, xs = fc.faces, fc.crossings
+    repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
+    if exact and manifold and not refine:
+        pts, faces, more = _exact(pts, faces, surf, inside, near_box)
+        report.update(more)
+        if more["method"] != "restricted Delaunay":
+            xs = pts[faces].mean(axis=1)
+            repaired = np.ones(len(faces), bool)
 
     mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
     mesh.metadata.update(_topology(faces, pts.shape[0], pts, near_box))
     mesh.metadata.update(
         crossings=xs,
-        repaired=np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired,
+        repaired=repaired,
         radius=float(pd.radius),
         seconds=time.perf_counter() - t0,
     )
@@ -344,6 +370,56 @@ def restricted_delaunay(
     # scanner coordinates: the samples exactly as given, inserted points mapped
     world = np.concatenate([pd.points, _frame.to_world(frame, pts[n:], np.float64)])
     return _frame.mesh_to_world(frame, mesh, vertices=world)
+
+
+def _exact(pts, faces, surf, inside, near_box):
+    """(points, faces, report): the restricted Delaunay mesh if it has the topology of the
+    surface's marching-cubes mesh (module ``_contract``), else that mesh contracted onto
+    the samples. Marching cubes is refined (at most 3 fine cells per voxel edge) until it
+    has 3 vertices per sample, so that every sample finds a vertex of its own, and, while it
+    has fewer than 16, until no missed tunnel is left unembedded (``isojax._mc33``)."""
+    from ._contract import contract
+    from .quality import _components, marching_cubes
+
+    aligned = dataclasses.replace(surf, frame=None)  # the samples' (cells') frame
+    n = pts.shape[0]
+    r = 1
+    mc = marching_cubes(aligned, refine=1, inside=inside)
+
+    def more(mc):
+        nv = len(mc.vertices)
+        return nv < 3 * n or (mc.metadata["unembedded_tunnels"] > 0 and nv < 16 * n)
+
+    while r < 3 and more(mc):
+        r += 1
+        mc = marching_cubes(aligned, refine=r, inside=inside)
+    ref = dict(euler=int(mc.euler_number), refine=r)
+    ref["unembedded_tunnels"] = int(mc.metadata["unembedded_tunnels"])
+    ref["components"] = _components(mc.edges, len(mc.vertices), np.unique(mc.faces))
+    top = _topology(faces, n, pts, near_box)
+    comps = _components(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), n, np.unique(faces))
+    if (top["boundary_edges"] == 0 and top["non_manifold_edges"] == 0
+            and top["isolated_vertices"] == 0 and top["euler"] == ref["euler"]
+            and comps == ref["components"]):  # fmt: skip
+        return pts, faces, dict(
+            method="restricted Delaunay", reference=ref, components=comps, inserted=0,
+            embedded=True, certified=ref["unembedded_tunnels"] == 0,
+        )  # fmt: skip
+    v, f, info = contract(mc.vertices, mc.faces, pts)
+    top = _topology(f, len(v), v, near_box)
+    comps = _components(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), len(v), np.unique(f))
+    certified = bool(
+        info["embedded"] and info["unplaced"] == 0 and ref["unembedded_tunnels"] == 0
+        and top["boundary_edges"] == 0
+        and top["non_manifold_edges"] == 0 and top["euler"] == ref["euler"]
+        and comps == ref["components"]
+    )  # fmt: skip
+    report = dict(
+        method="contracted marching cubes", reference=ref, components=comps,
+        inserted=len(v) - n, unplaced=info["unplaced"], embedded=info["embedded"],
+        certified=certified,
+    )  # fmt: skip
+    return v, f, report
 
 
 def _check_max_points(max_points, n: int) -> int:

@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from . import _frame, _mc33
+from ._embed import _grid_build
 from .surface import EmptySurfaceError, Isosurface
 
 __all__ = [
@@ -185,13 +186,15 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     keys, positions, faces = [], [], []
     n_vert = 0
     n_interior = 0
+    unembedded = 0
     for s, e in zip(starts, ends, strict=True):
         rows = order[s:e]
         vals = _brick_values(corners[rows], weights, c, tol)
         out = _mesh_brick(ijk[rows], vals, r, c, direction)
         if out is None:
             continue
-        g, f, lo_fine, arr = out
+        g, f, lo_fine, arr, u = out
+        unembedded += u
         k, p, n_interior = _weld_keys(g, lo_fine, arr, c, n_fine, n_interior)
         keys.append(k)
         positions.append(p)
@@ -209,6 +212,7 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     )
     vertices = o + positions[first] * hf
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces[keep], process=False, validate=False)
+    mesh.metadata["unembedded_tunnels"] = unembedded  # left as two disks: isojax._mc33
     return _frame.mesh_to_world(_frame.of(surf), mesh)  # scanner coordinates, faces outward
 
 
@@ -268,8 +272,8 @@ def _mesh_brick(ijk, vals, r, c, direction):
         return None
     verts, faces = verts.astype(np.float64), faces.astype(np.int64)
     # the cube interiors skimage decides wrongly, made the interpolant's (isojax._mc33)
-    faces, _ = _mc33.fix(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
-    return verts, faces, lo * r, arr
+    faces, _, unembedded = _mc33.fix(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
+    return verts, faces, lo * r, arr, unembedded
 
 
 def _weld_keys(g, lo_fine, arr, c, n_fine, n_interior):
@@ -477,37 +481,6 @@ def _tri_sq(p, t, degenerate):
             qz = az + abz * v + acz * w
     dx, dy, dz = px - qx, py - qy, pz - qz
     return dx * dx + dy * dy + dz * dz
-
-
-@numba.njit(cache=True, nogil=True)
-def _grid_build(tri, lo, g, dims):
-    """CSR lists of the triangles whose bounding box meets each grid cell."""
-    nx, ny, nz = dims[0], dims[1], dims[2]
-    nt = tri.shape[0]
-    box = np.empty((nt, 6), np.int64)
-    start = np.zeros(nx * ny * nz + 1, np.int64)
-    for t in range(nt):
-        for a in range(3):
-            mn = min(tri[t, 0, a], tri[t, 1, a], tri[t, 2, a])
-            mx = max(tri[t, 0, a], tri[t, 1, a], tri[t, 2, a])
-            box[t, a] = min(dims[a] - 1, max(0, int(np.floor((mn - lo[a]) / g))))
-            box[t, 3 + a] = min(dims[a] - 1, max(0, int(np.floor((mx - lo[a]) / g))))
-        for i in range(box[t, 0], box[t, 3] + 1):
-            for j in range(box[t, 1], box[t, 4] + 1):
-                for k in range(box[t, 2], box[t, 5] + 1):
-                    start[(i * ny + j) * nz + k + 1] += 1
-    for c in range(nx * ny * nz):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    items = np.empty(start[-1], np.int64)
-    for t in range(nt):
-        for i in range(box[t, 0], box[t, 3] + 1):
-            for j in range(box[t, 1], box[t, 4] + 1):
-                for k in range(box[t, 2], box[t, 5] + 1):
-                    c = (i * ny + j) * nz + k
-                    items[fill[c]] = t
-                    fill[c] += 1
-    return start, items
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

@@ -463,12 +463,12 @@ def _assert_closed_manifold(mesh, pts):
 
 @_random_fields
 def test_default_mesh_is_a_closed_manifold(seed, sigma, radius):
-    """On any smooth random field, the default mesh (repaired) is a closed, oriented
+    """On any smooth random field, the repaired mesh (``exact=False``) is a closed, oriented
     2-manifold whose faces are Delaunay faces, no sample left out that the plain mesh
     used, and the restricted Delaunay faces keep the theorem's 30 deg."""
     vol = random_field(24, seed, sigma)
     pd, surf = _mps(jax.random.key(seed), vol, radius)
-    mesh = restricted_delaunay(pd, surf)
+    mesh = restricted_delaunay(pd, surf, exact=False)
     if len(mesh.faces) == 0:
         return
     _assert_closed_manifold(mesh, np.asarray(pd.points))
@@ -488,7 +488,7 @@ def test_repair_makes_ct_meshes_closed_manifolds():
     plain = restricted_delaunay(pd, surf, repair=False)
     pts = np.asarray(pd.points)
     assert plain.metadata["non_manifold_edges"] > 0 or np.any(_fans(plain.faces, len(pts)) != 1)
-    mesh = restricted_delaunay(pd, surf)
+    mesh = restricted_delaunay(pd, surf, exact=False)
     _assert_closed_manifold(mesh, pts)
     md = mesh.metadata
     assert md["attached"] > 0 and md["isolated_vertices"] < plain.metadata["isolated_vertices"]

@@ -269,7 +269,7 @@ def test_adaptive_mesh_is_exact(monkeypatch):
         assert min_angle(mesh) >= 25.0
         with monkeypatch.context() as m:
             m.setattr(delaunay, "_reach", _reach_within_2r)
-            holed = isojax.restricted_delaunay(pd, surf, inside="below")
+            holed = isojax.restricted_delaunay(pd, surf, inside="below", exact=False)
         assert holed.metadata["boundary_edges"] > 0 and not exact(holed, vol, 0.0)
 
 

@@ -12,6 +12,7 @@ from test_refine import topology
 
 import isojax
 from isojax import _mc33
+from isojax._embed import crossing_faces
 from isojax.topology import EDGES, FACES, _cubes
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
@@ -63,7 +64,7 @@ def test_fix_tunnels_leaves_two_caps_where_the_interpolant_has_them():
     for c, tun in zip(a, exact, strict=True):
         vals = c.reshape(2, 2, 2)
         v, f, _, _ = skimage_mc(vals, 0.0)
-        f2, n = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
+        f2, n, _ = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
         fixed += n
         assert len(f2) == (6 if tun else 2)
         if not tun:  # two caps, wound as skimage winds a lone corner's cap of that sign
@@ -83,12 +84,13 @@ def test_fix_tunnels_leaves_two_caps_where_the_interpolant_has_them():
 def test_missed_tunnels_become_one_band():
     """Random cubes with an ambiguous face whose interpolant holds one tunnel (one piece, Euler
     characteristic 0, by the slice sweep) where skimage makes two disks: after the fix the
-    cube's surface is one consistently wound annulus on the same boundary edges."""
+    cube's surface is one consistently wound, embedded annulus on the same boundary edges, or,
+    where every band crosses itself (20 of these 28 cubes), skimage's two disks, counted."""
     rng = np.random.default_rng(3)
     a = rng.normal(size=(4000, 8))
     disks, roots = _cubes(a, EDGES, FACES)
     pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
-    found = 0
+    found = left = 0
     for c in a[(pieces == 1) & (disks == 0) & ~_mc33.opposite_pair(a)]:
         vals = c.reshape(2, 2, 2)
         v, f, _, _ = skimage_mc(vals, 0.0)
@@ -96,8 +98,12 @@ def test_missed_tunnels_become_one_band():
         if len(m.split(only_watertight=False)) != 2:
             continue  # skimage made the tunnel itself
         found += 1
-        f2, n = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
-        assert n == 1
+        f2, n, unembedded = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
+        assert n + unembedded == 1
+        if unembedded:  # every band from every start crosses itself: left as skimage made it
+            assert np.array_equal(f2, f)
+            left += 1
+            continue
         band = trimesh.Trimesh(v, f2, process=False)
         assert len(band.split(only_watertight=False)) == 1
         assert band.is_winding_consistent
@@ -109,7 +115,8 @@ def test_missed_tunnels_become_one_band():
             return {x for x in e if x[::-1] not in e}
 
         assert boundary(f2.tolist()) == boundary(f.tolist())
-    assert found >= 3
+        assert not crossing_faces(v, f2).any()  # embedded
+    assert found - left >= 3
 
 
 def test_cube_components_equal_brute_force():
@@ -242,10 +249,13 @@ def test_headsq_topology_where_skimage_is_wrong():
 
 
 @pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "bunny_ct_half.nrrd")), reason="no data")
-def test_bunny_marching_cubes_has_the_exact_topology():
+def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     """The CT bunny at 1000.5, closed: skimage misses 9 tunnels at ambiguous faces and makes 78
     false ones in case 4; isojax's marching cubes, with both fixed, is watertight, consistently
-    wound and of the exact count."""
+    wound and embedded, of the exact components, and of the exact Euler characteristic but
+    for the missed tunnels whose every band crosses itself (each left as two disks: +2).
+    Negative control: the band of the earlier rule (from the vertex of b nearest a[0]) makes
+    faces that cross."""
     import nrrd
 
     v, _ = nrrd.read(os.path.join(DATA, "bunny_ct_half.nrrd"))
@@ -255,6 +265,21 @@ def test_bunny_marching_cubes_has_the_exact_topology():
     m = trimesh.Trimesh(sv, sf, process=False)
     m.merge_vertices()
     assert topology(np.asarray(m.faces), len(m.vertices)) != exact  # the control
-    mc = isojax.marching_cubes(isojax.isosurface(vol, 1000.5), refine=1, inside="above")
+    surf = isojax.isosurface(vol, 1000.5)
+    mc = isojax.marching_cubes(surf, refine=1, inside="above")
     assert mc.is_watertight and mc.is_winding_consistent
-    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
+    assert not crossing_faces(mc.vertices, mc.faces).any()
+    k = mc.metadata["unembedded_tunnels"]
+    comps, chi = topology(np.asarray(mc.faces), len(mc.vertices))
+    assert 0 < k < 9 and comps == exact[0] and chi == exact[1] + 2 * k
+
+    def nearest_start(a, b, verts, cube):
+        pos = verts - cube
+        return _mc33._band(
+            a, b, pos, int(np.argmin([np.linalg.norm(pos[a[0]] - pos[v]) for v in b]))
+        )
+
+    with monkeypatch.context() as m:
+        m.setattr(_mc33, "_embedded_band", nearest_start)
+        old = isojax.marching_cubes(surf, refine=1, inside="above")
+    assert crossing_faces(old.vertices, old.faces).any()

@@ -1,0 +1,661 @@
+"""An exact-topology mesh on the Poisson-disk samples: marching cubes contracted onto them.
+
+Where the samples are too sparse for the topological ball property (creases across voxel
+faces, near-pinches, blobs smaller than ``r``: every CT scan), the restricted Delaunay
+triangulation of the samples is not homeomorphic to the surface. :func:`contract` meshes the
+same samples with the surface's topology instead:
+
+1. **The surface's own mesh.** :func:`isojax.marching_cubes` of the trilinear interpolant:
+   closed, embedded, of the exact topology but for its unembedded tunnels
+   (:mod:`isojax._mc33`). Its vertices lie on the surface (the interpolant is linear along
+   every grid line).
+2. **Regions.** Each sample takes the nearest mesh vertex not taken by another (within its 8
+   nearest), which moves onto the sample. A multi-source Dijkstra over the mesh's edges
+   grows the samples' geodesic Voronoi regions: the mesh's analogue of the restricted
+   Voronoi diagram. A component with no sample gets one at a vertex.
+3. **Contraction.** Every other vertex is collapsed into its region's root along the
+   Dijkstra tree, farthest first, each collapse only if it passes the **link condition**
+   (the two ends' common neighbours are the two opposite vertices, and the component keeps
+   more than 4 vertices). A collapse with the link condition is a homeomorphism of the
+   surface (Dey, Edelsbrunner, Guha and Nekhayev, "Topology preserving edge contraction",
+   1999), so the result has the mesh's topology, whatever the sampling density. Each
+   collapse (and each move in step 2) must also leave the mesh **embedded**: no changed
+   triangle may cross another, turn over or fold over a neighbour (exact segment-triangle
+   tests against the faces at its vertices, then every face whose box meets its own, from a
+   grid of the faces' boxes). A vertex that cannot be collapsed is kept: an *extra*
+   vertex, a surface point like the samples.
+4. **Delaunay flips.** An edge whose two opposite angles sum to more than pi is flipped,
+   where the quad is nearly flat (both pairs of normals within 30 degrees), the new edge is
+   not an edge already (flips keep the topology) and the embedding is kept. Then the
+   extras are tried once more against every neighbour, and flipped again.
+5. **The certificate.** Every pair of faces whose boxes meet is tested
+   (:func:`crossing_faces`); near a face that crosses another the mesh vertices are frozen
+   and the contraction runs again.
+
+The result is closed, oriented as the marching-cubes mesh, embedded and of its topology
+(the exact one wherever :mod:`isojax._mc33` is: see docs/design.md §7). Its vertices are the
+samples and the extras. It is not restricted Delaunay: the angle theorem does not hold, and
+the angles are measured (docs/design.md §7).
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numba
+import numpy as np
+
+from ._embed import (
+    _EPS,
+    _apart,
+    _box,
+    _crosses,
+    _dot,
+    _normal,
+    _pt,
+    _sub,
+    _tri_cross,
+    crossing_faces,
+)
+
+_FOLD = -0.99  # cos of the sharpest dihedral the contraction makes between two triangles
+_FLAT = np.cos(np.radians(30.0))  # flips only in quads flat to 30 degrees
+_CANDIDATES = 8  # nearest mesh vertices tried as a sample's root
+
+
+# --------------------------------------------------------------------------- embedding
+
+
+@numba.njit(cache=True)
+def _cells(b, lo, g, dims):
+    out = np.empty(6, np.int64)
+    for k in range(3):
+        out[k] = min(dims[k] - 1, max(0, int(np.floor((b[k] - lo[k]) / g))))
+        out[3 + k] = min(dims[k] - 1, max(0, int(np.floor((b[3 + k] - lo[k]) / g))))
+    return out
+
+
+@numba.njit(cache=True)
+def _grid_add(fi, F, P, grid):
+    """Add face ``fi`` (its current shape) to the grid cells its box meets.
+
+    ``grid`` = (lo, g, dims, head, node face, node next, node version, face version, [nodes
+    used]); the face's older nodes become stale, and :func:`_clear` unlinks stale and dead
+    nodes as it meets them. Returns the grid (its node arrays may have grown).
+    """
+    lo, g, dims, head, nface, nnext, nver, fver, used = grid
+    fver[fi] += 1
+    b = _cells(_box(P, F[fi], 0.0), lo, g, dims)
+    for i in range(b[0], b[3] + 1):
+        for j in range(b[1], b[4] + 1):
+            for k in range(b[2], b[5] + 1):
+                c = (i * dims[1] + j) * dims[2] + k
+                u = used[0]
+                if u == nface.shape[0]:
+                    nface = np.concatenate((nface, np.empty(u, np.int64)))
+                    nnext = np.concatenate((nnext, np.empty(u, np.int64)))
+                    nver = np.concatenate((nver, np.empty(u, np.int64)))
+                nface[u] = fi
+                nver[u] = fver[fi]
+                nnext[u] = head[c]
+                head[c] = u
+                used[0] = u + 1
+    return lo, g, dims, head, nface, nnext, nver, fver, used
+
+
+@numba.njit(cache=True)
+def _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
+    """The triangles ``new`` (k, 3) are not degenerate, cross neither each other nor a live
+    face at a vertex of ``ring`` (except faces with ``skip[f] == q``: those they replace).
+
+    The faces at the ring's vertices first (the likely ones), then every face whose box
+    meets a new face's (``grid``, :func:`_grid_add`). ``seen[-1]`` counts the calls, to
+    visit each face once.
+    """
+    tol = scale * 1e-7
+    k = new.shape[0]
+    nrm = np.empty((k, 3))
+    box = np.empty((k, 6))
+    for i in range(k):
+        t = new[i]
+        n = _normal(P, t[0], t[1], t[2])
+        if _dot(n, n) <= (scale * 1e-9) ** 4:
+            return False
+        nrm[i, 0], nrm[i, 1], nrm[i, 2] = n
+        b = _box(P, t, scale * _EPS)
+        for c in range(6):
+            box[i, c] = b[c]
+        for j in range(i):
+            if _crosses(P, t, n, new[j], (nrm[j, 0], nrm[j, 1], nrm[j, 2]), tol, _FOLD):
+                return False
+    seen[-1] += 1
+    mark = seen[-1]
+    for w in ring:
+        j = vhead[w]
+        while j >= 0:
+            f = vf[j]
+            j = vn[j]
+            if not falive[f] or skip[f] == q or seen[f] == mark:
+                continue
+            seen[f] = mark
+            g = F[f]
+            bg = _box(P, g, 0.0)
+            ng = (np.nan, 0.0, 0.0)
+            for i in range(k):
+                if _apart((box[i, 0], box[i, 1], box[i, 2], box[i, 3], box[i, 4], box[i, 5]), bg):
+                    continue
+                if ng[0] != ng[0]:
+                    ng = _normal(P, g[0], g[1], g[2])
+                if _crosses(P, new[i], (nrm[i, 0], nrm[i, 1], nrm[i, 2]), g, ng, tol, _FOLD):
+                    return False
+    # every other face whose box meets a new face's
+    lo, gs, dims, head, nface, nnext, nver, fver, used = grid
+    for i in range(k):
+        bi = (box[i, 0], box[i, 1], box[i, 2], box[i, 3], box[i, 4], box[i, 5])
+        ni = (nrm[i, 0], nrm[i, 1], nrm[i, 2])
+        cb = _cells(bi, lo, gs, dims)
+        for x in range(cb[0], cb[3] + 1):
+            for y in range(cb[1], cb[4] + 1):
+                for z in range(cb[2], cb[5] + 1):
+                    c = (x * dims[1] + y) * dims[2] + z
+                    s = head[c]
+                    prev = -1
+                    while s >= 0:
+                        f = nface[s]
+                        nxt = nnext[s]
+                        if not falive[f] or nver[s] != fver[f]:  # stale: unlink
+                            if prev < 0:
+                                head[c] = nxt
+                            else:
+                                nnext[prev] = nxt
+                            s = nxt
+                            continue
+                        prev = s
+                        s = nxt
+                        if skip[f] == q or seen[f] == mark:
+                            continue
+                        g = F[f]
+                        if _apart(bi, _box(P, g, 0.0)):
+                            continue
+                        if _crosses(P, new[i], ni, g, _normal(P, g[0], g[1], g[2]), tol, _FOLD):
+                            return False
+    return True
+
+
+# --------------------------------------------------------------------------- the stages
+
+
+@numba.njit(cache=True)
+def _adjacency(f, nv):
+    deg = np.zeros(nv, np.int64)
+    for i in range(f.shape[0]):
+        for k in range(3):
+            deg[f[i, k]] += 2
+    ptr = np.zeros(nv + 1, np.int64)
+    for a in range(nv):
+        ptr[a + 1] = ptr[a] + deg[a]
+    nbr = np.empty(ptr[-1], np.int64)
+    fill = ptr[:-1].copy()
+    for i in range(f.shape[0]):
+        for k in range(3):
+            a = f[i, k]
+            nbr[fill[a]] = f[i, (k + 1) % 3]
+            nbr[fill[a] + 1] = f[i, (k + 2) % 3]
+            fill[a] += 2
+    return ptr, nbr
+
+
+@numba.njit(cache=True)
+def _regions(P, ptr, nbr, roots):
+    """Multi-source Dijkstra over the mesh's edges: (distance, region, parent) per vertex."""
+    nv = P.shape[0]
+    dist = np.full(nv, np.inf)
+    lab = np.full(nv, -1, np.int64)
+    par = np.full(nv, -1, np.int64)
+    h = [(0.0, np.int64(0))]
+    h.pop()
+    for s in range(roots.shape[0]):
+        r = roots[s]
+        dist[r] = 0.0
+        lab[r] = s
+        h.append((0.0, r))
+    heapq.heapify(h)
+    done = np.zeros(nv, np.bool_)
+    while len(h) > 0:
+        d, a = heapq.heappop(h)
+        if done[a]:
+            continue
+        done[a] = True
+        for j in range(ptr[a], ptr[a + 1]):
+            b = nbr[j]
+            if done[b]:
+                continue
+            e = _sub(_pt(P, a), _pt(P, b))
+            nd = d + np.sqrt(_dot(e, e))
+            if nd < dist[b]:
+                dist[b] = nd
+                lab[b] = lab[a]
+                par[b] = a
+                heapq.heappush(h, (nd, b))
+    return dist, lab, par
+
+
+@numba.njit(cache=True)
+def _vertex_faces(F, falive, nv):
+    """Linked lists of each vertex's live faces: head, tail, face, next, [nodes used]."""
+    vhead = np.full(nv, -1, np.int64)
+    vtail = np.full(nv, -1, np.int64)
+    vf = np.empty(7 * F.shape[0], np.int64)  # room for the flips' new incidences
+    vn = np.full(7 * F.shape[0], -1, np.int64)
+    k = 0
+    for i in range(F.shape[0]):
+        if not falive[i]:
+            continue
+        for c in range(3):
+            a = F[i, c]
+            vf[k] = i
+            if vhead[a] < 0:
+                vhead[a] = k
+            else:
+                vn[vtail[a]] = k
+            vtail[a] = k
+            k += 1
+    return vhead, vtail, vf, vn, np.array([k])
+
+
+@numba.njit(cache=True)
+def _ring(a, F, falive, vhead, vf, vn, stamp, sq):
+    """The vertices of ``a``'s live faces (``a`` included), each once."""
+    out = []
+    j = vhead[a]
+    while j >= 0:
+        fi = vf[j]
+        j = vn[j]
+        if falive[fi]:
+            for c in range(3):
+                b = F[fi, c]
+                if stamp[b] != sq:
+                    stamp[b] = sq
+                    out.append(b)
+    return out
+
+
+@numba.njit(cache=True)
+def _faces_of(a, F, falive, vhead, vf, vn):
+    out = []
+    j = vhead[a]
+    while j >= 0:
+        if falive[vf[j]]:
+            out.append(vf[j])
+        j = vn[j]
+    return out
+
+
+@numba.njit(cache=True)
+def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
+    """Steps 2-4 (module docstring) on the mesh (P, F), in place; see :func:`contract`.
+
+    ``frozen`` vertices are not moved, collapsed, collapsed into nor flipped around.
+    Returns (root per seed or -1, live vertices, live faces, flips).
+    """
+    nv = P.shape[0]
+    nf = F.shape[0]
+    falive = np.ones(nf, np.bool_)
+    vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
+    grid = (lo, g, dims, np.full(dims[0] * dims[1] * dims[2], -1, np.int64),
+            np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64),
+            np.zeros(nf, np.int64), np.zeros(1, np.int64))  # fmt: skip
+    for i in range(nf):
+        grid = _grid_add(i, F, P, grid)
+    skip = np.zeros(nf, np.int64)
+    seen = np.zeros(nf + 1, np.int64)
+    q = 0
+    stamp = np.zeros(nv, np.int64)
+    sq = 0
+
+    # step 2: each sample moves its root vertex onto itself (the first candidate that can)
+    ns = seeds.shape[0]
+    root = np.full(ns, -1, np.int64)
+    isroot = np.zeros(nv, np.bool_)
+    for s in range(ns):
+        for ci in range(cand.shape[1]):
+            a = cand[s, ci]
+            if isroot[a] or frozen[a]:
+                continue
+            fl = _faces_of(a, F, falive, vhead, vf, vn)
+            new = np.empty((len(fl), 3), np.int64)
+            q += 1
+            for m in range(len(fl)):
+                new[m] = F[fl[m]]
+                skip[fl[m]] = q
+            old = P[a].copy()
+            P[a] = seeds[s]
+            sq += 1
+            ring = _ring(a, F, falive, vhead, vf, vn, stamp, sq)
+            good = _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid)
+            if good:
+                root[s] = a
+                isroot[a] = True
+                for fi in fl:
+                    grid = _grid_add(fi, F, P, grid)
+                break
+            P[a] = old
+    # a component with no root gets one at a vertex
+    has = np.zeros(comp.max() + 1, np.bool_)
+    for s in range(ns):
+        if root[s] >= 0:
+            has[comp[root[s]]] = True
+    for a in range(nv):
+        if not has[comp[a]]:
+            has[comp[a]] = True
+            isroot[a] = True
+    ptr, nbr = _adjacency(F, nv)
+    dist, lab, par = _regions(P, ptr, nbr, np.flatnonzero(isroot))
+    order = np.argsort(-dist)
+    ncomp = np.zeros(comp.max() + 1, np.int64)
+    for a in range(nv):
+        ncomp[comp[a]] += 1
+    valive = np.ones(nv, np.bool_)
+
+    # step 3, and the second try of step 4: collapses
+    nflip = 0
+    for phase in range(2):
+        if phase == 1:
+            nf_, grid = _flips(
+                P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid
+            )
+            nflip += nf_
+            q += 4 * F.shape[0] + 1  # past every mark _flips used
+            vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
+        for it in range(nv):
+            a = order[it]
+            if isroot[a] or not valive[a] or frozen[a] or ncomp[comp[a]] <= 4:
+                continue
+            # targets: the Dijkstra parent's representative; then (phase 1) every neighbour,
+            # those of the same region first
+            sq += 1
+            tl = []
+            if phase == 0:
+                t = par[a]
+                while not valive[t]:
+                    t = par[t]
+                tl.append(t)
+            else:
+                for same in (True, False):
+                    for b in _ring(a, F, falive, vhead, vf, vn, stamp, sq):
+                        if b != a and (lab[b] == lab[a]) == same:
+                            tl.append(b)
+            for t in tl:
+                if frozen[t]:
+                    continue
+                sq += 1
+                tring = _ring(t, F, falive, vhead, vf, vn, stamp, sq)
+                if stamp[a] != sq:
+                    continue  # not adjacent
+                tmark = sq
+                sq += 1
+                fl = _faces_of(a, F, falive, vhead, vf, vn)
+                common = 0
+                nshared = 0
+                for fi in fl:
+                    if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
+                        nshared += 1
+                    for c in range(3):
+                        b = F[fi, c]
+                        if b != a and b != t and stamp[b] == tmark:
+                            stamp[b] = sq
+                            common += 1
+                if common != 2 or nshared != 2:
+                    continue  # the link condition
+                q += 1
+                new = np.empty((len(fl) - 2, 3), np.int64)
+                ok = True
+                m = 0
+                for fi in fl:
+                    skip[fi] = q
+                    if not (F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t):
+                        n0 = _normal(P, F[fi, 0], F[fi, 1], F[fi, 2])
+                        for c in range(3):
+                            new[m, c] = t if F[fi, c] == a else F[fi, c]
+                        n1 = _normal(P, new[m, 0], new[m, 1], new[m, 2])
+                        if _dot(n0, n1) <= 0.0:
+                            ok = False  # the triangle would turn over
+                        m += 1
+                if not ok:
+                    continue
+                sq += 1
+                ring = _ring(a, F, falive, vhead, vf, vn, stamp, sq)
+                for b in tring:
+                    if stamp[b] != sq:
+                        ring.append(b)
+                if not _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
+                    continue
+                for fi in fl:
+                    if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
+                        falive[fi] = False
+                    else:
+                        for c in range(3):
+                            if F[fi, c] == a:
+                                F[fi, c] = t
+                        grid = _grid_add(fi, F, P, grid)
+                vn[vtail[t]] = vhead[a]
+                vtail[t] = vtail[a]
+                valive[a] = False
+                par[a] = t
+                ncomp[comp[a]] -= 1
+                break
+    nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid)
+    nflip += nf_
+    return root, valive, falive, nflip
+
+
+@numba.njit(cache=True)
+def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid):
+    """Delaunay flips (step 4) of the live faces, in place. The vertex-face lists gain the
+    new incidences but keep stale ones (rebuild them before collapsing)."""
+    nv = P.shape[0]
+    he = dict()
+    for i in range(F.shape[0]):
+        if falive[i]:
+            for k in range(3):
+                he[F[i, (k + 1) % 3] * nv + F[i, (k + 2) % 3]] = i
+    stack = []
+    for key in he:
+        a, b = key // nv, key % nv
+        if a < b:
+            stack.append((a, b))
+    nflip = 0
+    new = np.empty((2, 3), np.int64)
+    ring = np.empty(4, np.int64)
+    while len(stack) > 0:
+        a, b = stack.pop()
+        ka, kb = a * nv + b, b * nv + a
+        if ka not in he or kb not in he:
+            continue
+        fi, gi = he[ka], he[kb]
+        c = F[fi, 0] + F[fi, 1] + F[fi, 2] - a - b
+        d = F[gi, 0] + F[gi, 1] + F[gi, 2] - a - b
+        if c == d or (c * nv + d) in he or (d * nv + c) in he:
+            continue
+        if frozen[a] or frozen[b] or frozen[c] or frozen[d]:
+            continue
+        pa, pb, pc, pd = _pt(P, a), _pt(P, b), _pt(P, c), _pt(P, d)
+        u1, w1 = _sub(pa, pc), _sub(pb, pc)
+        u2, w2 = _sub(pb, pd), _sub(pa, pd)
+        c1 = _dot(u1, w1) / np.sqrt(_dot(u1, u1) * _dot(w1, w1))
+        c2 = _dot(u2, w2) / np.sqrt(_dot(u2, u2) * _dot(w2, w2))
+        if np.arccos(min(1.0, max(-1.0, c1))) + np.arccos(min(1.0, max(-1.0, c2))) <= np.pi + 1e-9:
+            continue
+        nf0 = _normal(P, c, a, b)
+        ng0 = _normal(P, d, b, a)
+        n1 = _normal(P, c, a, d)
+        n2 = _normal(P, d, b, c)
+        if (_dot(nf0, ng0) < _FLAT * np.sqrt(_dot(nf0, nf0) * _dot(ng0, ng0))
+                or _dot(n1, n2) < _FLAT * np.sqrt(_dot(n1, n1) * _dot(n2, n2))
+                or _dot(n1, nf0) <= 0.0 or _dot(n2, ng0) <= 0.0):  # fmt: skip
+            continue
+        new[0, 0], new[0, 1], new[0, 2] = c, a, d
+        new[1, 0], new[1, 1], new[1, 2] = d, b, c
+        q += 1
+        skip[fi] = q
+        skip[gi] = q
+        ring[0], ring[1], ring[2], ring[3] = a, b, c, d
+        if not _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
+            continue
+        F[fi, 0], F[fi, 1], F[fi, 2] = c, a, d
+        F[gi, 0], F[gi, 1], F[gi, 2] = d, b, c
+        grid = _grid_add(fi, F, P, grid)
+        grid = _grid_add(gi, F, P, grid)
+        # the vertex-face lists: d gains fi, c gains gi (b and a keep stale entries)
+        for w, h in ((d, fi), (c, gi)):
+            u = used[0]
+            if u == vf.shape[0]:
+                return nflip, grid  # the node pool is spent: stop flipping
+            vf[u] = h
+            vn[u] = -1
+            vn[vtail[w]] = u
+            vtail[w] = u
+            used[0] = u + 1
+        del he[ka]
+        del he[kb]
+        he[c * nv + a] = fi
+        he[a * nv + d] = fi
+        he[d * nv + c] = fi
+        he[d * nv + b] = gi
+        he[b * nv + c] = gi
+        he[c * nv + d] = gi
+        nflip += 1
+        stack.append((min(c, a), max(c, a)))
+        stack.append((min(a, d), max(a, d)))
+        stack.append((min(d, b), max(d, b)))
+        stack.append((min(b, c), max(b, c)))
+    return nflip, grid
+
+
+def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Contract a closed, embedded, oriented mesh onto ``seeds`` (points on its surface).
+
+    Parameters
+    ----------
+    vertices, faces : the mesh (marching cubes of the surface: module docstring).
+    seeds : (n, 3) the samples, within about a mesh edge of the mesh.
+    rounds : the collapses check the embedding locally (the faces at the changed faces'
+        vertices); the whole result is then tested. Where a face crosses another, the mesh
+        vertices within twice its size are frozen (neither moved nor collapsed) and the
+        contraction is run again, at most ``rounds`` times.
+
+    Returns
+    -------
+    (vertices, faces, info): vertices are ``seeds`` in their order, then the extra vertices
+    (mesh vertices kept); faces oriented as the input's. A seed that found no root of its own
+    splits the nearest face that takes it without a crossing (a stellar subdivision: same
+    topology); one that finds none is an isolated vertex. ``info``: ``extras``, ``unplaced``
+    (seeds in no triangle), ``flips``,
+    ``rounds``, ``frozen`` (mesh vertices frozen), ``components`` of the input and
+    ``embedded`` (no face crosses another: the last test found none).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    V = np.array(vertices, np.float64)
+    F0 = np.array(faces, np.int64)
+    S = np.asarray(seeds, np.float64)
+    nv = V.shape[0]
+    e = F0[:, [0, 1, 2, 1, 2, 0]].reshape(-1, 2)
+    ncomp, comp = connected_components(
+        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)), directed=False
+    )
+    k = min(_CANDIDATES, nv)
+    tree = cKDTree(V)
+    cand = tree.query(S, k=k)[1].reshape(len(S), k).astype(np.int64)
+    lo = V.min(axis=0)
+    ext = V.max(axis=0) - lo
+    scale = float(np.linalg.norm(ext))
+    edge = float(np.median(np.linalg.norm(V[F0[:, 0]] - V[F0[:, 1]], axis=1)))
+    g = max(2.0 * edge, float(np.cbrt(np.prod(ext) / 1e7)), 1e-300)  # at most ~1e7 cells
+    dims = (np.floor(ext / g) + 1).astype(np.int64)
+    frozen = np.zeros(nv, bool)
+    for rnd in range(rounds + 1):
+        P, F = V.copy(), F0.copy()
+        root, valive, falive, flips = _run(
+            P, F, cand, S, comp.astype(np.int64), frozen, scale, lo, g, dims
+        )
+        F = F[falive]
+        root, P, F = _split_in(root, P, F, S, scale)
+        bad = crossing_faces(P, F)
+        if not bad.any() or rnd == rounds:
+            break
+        # freeze the mesh vertices within twice each crossing face's size of it
+        tri = P[F[bad]]
+        centre = tri.mean(axis=1)
+        size = np.linalg.norm(tri - centre[:, None], axis=2).max(axis=1)
+        for idx in tree.query_ball_point(centre, 2.0 * size):
+            frozen[idx] = True
+    n = len(S)
+    extras = np.flatnonzero(valive)
+    extras = extras[~np.isin(extras, root)]
+    index = np.full(P.shape[0], -1, np.int64)
+    placed = root >= 0
+    index[root[placed]] = np.flatnonzero(placed)
+    index[extras] = n + np.arange(len(extras))
+    out_v = np.concatenate([S, P[extras]])
+    info = dict(
+        extras=len(extras),
+        unplaced=int(n - placed.sum()),
+        flips=int(flips),
+        rounds=rnd + 1,
+        frozen=int(frozen.sum()),
+        components=int(ncomp),
+        embedded=not bad.any(),
+    )
+    return out_v, index[F], info
+
+
+def _split_in(root, P, F, S, scale):
+    """Each seed with no root splits the nearest of the faces near it (by centroid) into three
+    at itself, the first that crosses no face near it: (roots, positions, faces)."""
+    from scipy.spatial import cKDTree
+
+    todo = np.flatnonzero(root < 0)
+    if todo.size == 0 or len(F) == 0:
+        return root, P, F
+    P = np.concatenate([P, S[todo]])
+    F = F.copy()
+    cen = P[F].mean(axis=1)
+    tree = cKDTree(cen)
+    size = float(np.median(np.linalg.norm(P[F[:, 0]] - P[F[:, 1]], axis=1)))
+    root = root.copy()
+    added = []
+    for i, s in enumerate(todo):
+        v = len(P) - len(todo) + i
+        for f in tree.query(S[s], k=min(8, len(F)))[1]:
+            x, y, z = F[f]
+            new = np.array([[x, y, v], [y, z, v], [z, x, v]], np.int64)
+            tri = P[F[f]]
+            reach = float(np.linalg.norm(tri - S[s], axis=1).max()) + 2 * size
+            near = np.array([h for h in tree.query_ball_point(S[s], reach) if h != f], np.int64)
+            near = np.concatenate([near, np.asarray(added, np.int64)])
+            if _new_cross(P, new, F[near], scale * 1e-7):
+                continue
+            F[f] = new[0]
+            F = np.concatenate([F, new[1:]])
+            added += [f, len(F) - 2, len(F) - 1]  # faces the centroid tree does not know
+            root[s] = v
+            break
+    return root, P, F
+
+
+@numba.njit(cache=True)
+def _new_cross(P, new, others, tol):
+    """One of the triangles ``new`` crosses another of them or one of ``others``."""
+    for i in range(new.shape[0]):
+        for j in range(i):
+            if _tri_cross(P, new[i], new[j], tol, _FOLD):
+                return True
+        for h in range(others.shape[0]):
+            if not _apart(_box(P, new[i], tol), _box(P, others[h], 0.0)) and _tri_cross(
+                P, new[i], others[h], tol, _FOLD
+            ):
+                return True
+    return False

@@ -1,0 +1,124 @@
+"""The default mesh of a closed surface has the surface's topology (isojax._contract).
+
+Oracles: :func:`isojax.surface_topology` (the exact count, from the voxels alone), an exact
+test of every pair of faces (:func:`isojax._contract.crossing_faces`), trimesh, and where
+installed manifold3d and TetGen. Negative controls: the repaired restricted Delaunay mesh
+(``exact=False``) of the same samples, and the naive dual of the same regions (no link
+condition), both of another topology.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.spatial import cKDTree
+from test_refine import headsq_closed, random_field, topology
+
+import isojax
+from isojax._contract import contract
+from isojax._embed import crossing_faces
+
+
+def _check_exact(mesh, pd, exact):
+    """Closed, wound, embedded, every sample a vertex of a triangle, of the topology ``exact``
+    but for the missed tunnels marching cubes left as two disks (each: chi + 2)."""
+    md = mesh.metadata
+    n = len(pd.points)
+    k = md["reference"]["unembedded_tunnels"]
+    exact = (exact[0], exact[1] + 2 * k)
+    assert md["method"] == "contracted marching cubes" and md["certified"] == (k == 0)
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert md["boundary_edges"] == 0 and md["non_manifold_edges"] == 0
+    assert np.array_equal(np.asarray(mesh.vertices)[:n], np.asarray(pd.points))
+    assert np.unique(mesh.faces).size == len(mesh.vertices)  # samples and extras all used
+    assert not crossing_faces(mesh.vertices, mesh.faces).any()
+    assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == exact
+    assert mesh.volume > 0  # outward
+
+
+def test_headsq_default_mesh_has_the_exact_topology():
+    """headsq closed at 500.5, r = 0.02: the default mesh is certified, of the exact topology
+    (36 components, chi 30), and manifold3d and TetGen accept it. Negative control: the
+    repaired restricted Delaunay mesh of the same samples has another topology."""
+    vol, surf = headsq_closed()
+    exact = isojax.surface_topology(vol, 500.5)
+    assert exact == (36, 30)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.02)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    _check_exact(mesh, pd, exact)
+    assert mesh.metadata["inserted"] < 0.1 * len(pd.points)
+    rdt = isojax.restricted_delaunay(pd, surf, exact=False)
+    assert topology(np.asarray(rdt.faces), len(rdt.vertices)) != exact
+    m3 = pytest.importorskip("manifold3d")
+    man = m3.Manifold(m3.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                              tri_verts=np.asarray(mesh.faces, np.uint32)))  # fmt: skip
+    assert man.status() == m3.Error.NoError and man.num_vert() == len(mesh.vertices)
+    tetgen = pytest.importorskip("tetgen")
+    nodes, elems = tetgen.TetGen(
+        np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    ).tetrahedralize()[:2]
+    assert len(elems) > len(mesh.faces)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), radius=st.sampled_from([0.06, 0.1]))
+def test_random_fields_default_mesh_is_exact(seed, radius):
+    """On smooth random fields (every surface inside the box), the default mesh is a closed,
+    embedded manifold of the exact topology: the restricted Delaunay mesh where it has it,
+    else the contracted one (certified)."""
+    vol = random_field(32, seed, 2.0)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(seed), surf, radius=radius)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    exact = isojax.surface_topology(vol, 0.0)
+    if mesh.metadata["method"] == "restricted Delaunay":
+        assert mesh.is_watertight and mesh.metadata["isolated_vertices"] == 0
+        assert not crossing_faces(mesh.vertices, mesh.faces).any()
+        assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == exact
+    else:
+        _check_exact(mesh, pd, exact)
+
+
+def _regions_dual(v, f, seeds):
+    """The naive dual of the seeds' regions on a mesh: a triangle for each face whose three
+    vertices fall in three different regions (nearest seed), no link condition."""
+    lab = cKDTree(seeds).query(v)[1]
+    t = lab[f]
+    keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])
+    return t[keep]
+
+
+def test_contraction_keeps_a_torus_at_any_density():
+    """A torus (genus 1) contracted onto ever fewer samples stays one component of chi 0,
+    closed and embedded, down to a handful of vertices. Negative control: the naive dual of the
+    same regions is not a torus at the coarsest sampling."""
+    surf = isojax.isosurface(isojax.examples.torus(48), 0.0)
+    mc = isojax.marching_cubes(surf, refine=1)
+    rng = np.random.default_rng(0)
+    wrong = 0
+    for k in (400, 60, 12):
+        seeds = np.asarray(mc.vertices)[rng.choice(len(mc.vertices), k, replace=False)]
+        v, f, info = contract(mc.vertices, mc.faces, seeds)
+        assert info["embedded"] and info["unplaced"] == 0
+        assert topology(f, len(v)) == (1, 0)
+        assert not crossing_faces(v, f).any()
+        naive = _regions_dual(np.asarray(mc.vertices), np.asarray(mc.faces), seeds)
+        wrong += topology(naive, k) != (1, 0)
+    assert wrong >= 1
+
+
+def test_crossing_faces_is_exact():
+    """Two triangles that pierce each other are found, two that only share a vertex or an edge
+    (at any dihedral short of flat) are not, and a pair folded flat onto each other is."""
+    P = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, -1], [0.3, 0.2, 1], [0.2, 0.4, 1],
+                  [1, 1, 0.01], [1, 1, 1e-16]], float)  # fmt: skip
+    assert crossing_faces(P, np.array([[0, 1, 2], [3, 4, 5]])).all()
+    assert not crossing_faces(P, np.array([[0, 1, 2], [0, 4, 5]])).any()  # a shared vertex
+    assert not crossing_faces(P, np.array([[0, 1, 2], [2, 1, 6]])).any()  # an edge, bent
+    assert crossing_faces(P, np.array([[0, 1, 2], [1, 2, 0]])).all()  # the same face twice
+    folded = np.array([[0, 1, 2], [1, 0, 7]])  # 7 lies (numerically) in the plane, over 2's side
+    P[7] = [0.5, 0.5, 0.0]
+    assert crossing_faces(P, folded).all()
