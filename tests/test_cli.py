@@ -217,7 +217,8 @@ def test_mesh_and_quality(tmp_path, capsys):
 
 def test_mesh_repair_default_and_no_repair(tmp_path, capsys):
     """A random field whose plain mesh has a non-manifold edge: `isojax mesh` writes a
-    closed 2-manifold by default and says what the repair did; --no-repair writes the
+    closed 2-manifold by default (marching cubes contracted onto the samples, certified),
+    --no-exact the repaired one and says what the repair did; --no-repair writes the
     paper's plain mesh and says it is not a manifold."""
     import trimesh
     from test_refine import random_field
@@ -225,20 +226,21 @@ def test_mesh_repair_default_and_no_repair(tmp_path, capsys):
     vol = random_field(32, seed=3)
     np.save(tmp_path / "rf.npy", np.asarray(vol.values))
     seen = {}
-    for flags in ([], ["--no-repair"]):
-        out = tmp_path / f"rf{len(flags)}.ply"
+    for flags in ([], ["--no-exact"], ["--no-repair"]):
+        out = tmp_path / f"rf{len(seen)}.ply"
         code, stdout, err = run(
             capsys, "mesh", tmp_path / "rf.npy", "--level", 0, "-r", 0.03, *flags, "-o", out
         )
         assert code == 0, err
-        seen[bool(flags)] = stdout
+        seen[tuple(flags)] = stdout
         mesh = trimesh.load(out, process=False)
         e = np.sort(mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         mult = np.unique(e, axis=0, return_counts=True)[1]
-        assert np.all(mult == 2) != bool(flags)
-    assert "repaired to a closed 2-manifold" in seen[False]
-    assert "non-manifold edges 0" in seen[False]
-    assert "not a closed manifold" in seen[True]
+        assert np.all(mult == 2) == (flags != ["--no-repair"])
+    assert "contracted onto the samples" in seen[()] and "; certified" in seen[()]
+    assert "repaired to a closed 2-manifold" in seen[("--no-exact",)]
+    assert "non-manifold edges 0" in seen[()] and "non-manifold edges 0" in seen[("--no-exact",)]
+    assert "not a closed manifold" in seen[("--no-repair",)]
 
 
 def test_mesh_and_quality_errors(tmp_path, capsys):

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
-from test_refine import headsq_closed, random_field, topology
+from test_refine import DATA, headsq_closed, random_field, topology
 
 import isojax
 from isojax._contract import contract
@@ -122,3 +122,28 @@ def test_crossing_faces_is_exact():
     folded = np.array([[0, 1, 2], [1, 0, 7]])  # 7 lies (numerically) in the plane, over 2's side
     P[7] = [0.5, 0.5, 0.0]
     assert crossing_faces(P, folded).all()
+
+
+def test_ct_bunny_default_mesh_has_the_exact_components():
+    """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
+    is closed, embedded, of the exact components, and of the exact Euler characteristic but
+    for marching cubes' unembedded tunnels; the repaired restricted Delaunay mesh (negative
+    control) loses hundreds of components."""
+    nrrd = pytest.importorskip("nrrd")
+    path = DATA / "bunny_ct_half.nrrd"
+    if not path.exists():
+        pytest.skip(f"no CT data at {path}")
+    v, _ = nrrd.read(str(path))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 1000.5, inside="above", width=2)
+    surf = isojax.isosurface(vol, 1000.5)
+    exact = isojax.surface_topology(vol, 1000.5)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    md = mesh.metadata
+    k = md["reference"]["unembedded_tunnels"]
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    assert not crossing_faces(mesh.vertices, mesh.faces).any()
+    assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == (exact[0], exact[1] + 2 * k)
+    assert md["isolated_vertices"] <= 0.005 * len(pd.points)
+    rdt = isojax.restricted_delaunay(pd, surf, exact=False)
+    assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
