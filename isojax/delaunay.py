@@ -376,8 +376,9 @@ def _exact(pts, faces, surf, inside, near_box):
     """(points, faces, report): the restricted Delaunay mesh if it has the topology of the
     surface's marching-cubes mesh (module ``_contract``), else that mesh contracted onto
     the samples. Marching cubes is refined (at most 3 fine cells per voxel edge) until it
-    has 3 vertices per sample, so that every sample finds a vertex of its own, and, while it
-    has fewer than 16, until no missed tunnel is left unembedded (``isojax._mc33``)."""
+    has 3 vertices per sample, so that every sample finds a vertex of its own. (Refining
+    further where a tunnel is left unembedded, ``isojax._mc33``, fixed 7 of the bunny's 8 at
+    4x the time and twice the vertices left: not done.)"""
     from ._contract import contract
     from .quality import _components, marching_cubes
 
@@ -386,11 +387,7 @@ def _exact(pts, faces, surf, inside, near_box):
     r = 1
     mc = marching_cubes(aligned, refine=1, inside=inside)
 
-    def more(mc):
-        nv = len(mc.vertices)
-        return nv < 3 * n or (mc.metadata["unembedded_tunnels"] > 0 and nv < 16 * n)
-
-    while r < 3 and more(mc):
+    while r < 3 and len(mc.vertices) < 3 * n:
         r += 1
         mc = marching_cubes(aligned, refine=r, inside=inside)
     ref = dict(euler=int(mc.euler_number), refine=r)
