@@ -539,10 +539,10 @@ def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np
     ----------
     vertices, faces : the mesh (marching cubes of the surface: module docstring).
     seeds : (n, 3) the samples, within about a mesh edge of the mesh.
-    rounds : the collapses check the embedding locally (the faces at the changed faces'
-        vertices); the whole result is then tested. Where a face crosses another, the mesh
-        vertices within twice its size are frozen (neither moved nor collapsed) and the
-        contraction is run again, at most ``rounds`` times.
+    rounds : each move, collapse and flip is checked to keep the mesh embedded (module
+        docstring), and the whole result is then tested. Where a face crosses another, the
+        mesh vertices within twice its size are frozen (neither moved nor collapsed) and
+        the contraction is run again, at most ``rounds`` times.
 
     Returns
     -------
