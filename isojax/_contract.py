@@ -24,10 +24,14 @@ same samples with the surface's topology instead:
    tests against the faces at its vertices, then every face whose box meets its own, from a
    grid of the faces' boxes). A vertex that cannot be collapsed is kept: an *extra*
    vertex, a surface point like the samples.
-4. **Delaunay flips.** An edge whose two opposite angles sum to more than pi is flipped,
-   where the quad is nearly flat (both pairs of normals within 30 degrees), the new edge is
-   not an edge already (flips keep the topology) and the embedding is kept. Then the
-   extras are tried once more against every neighbour, and flipped again.
+4. **Flips.** An edge is flipped where that raises the smallest angle of its two triangles
+   (Lawson's rule, which in the plane gives the Delaunay triangulation; each flip raises
+   the sorted angle list, so flipping ends), the new pair is flat (normals within 30
+   degrees; the old pair may fold, as a sliver's normal does) and turned as the old one,
+   the new edge is not an edge already (flips keep the topology) and the embedding is
+   kept. Then the extras are tried once more against every neighbour, and flipped again.
+   A seed left without a vertex splits the nearest face that takes it without a crossing
+   (:func:`_split_in`), and the mesh is flipped once more.
 5. **The certificate.** Every pair of faces whose boxes meet is tested
    (:func:`crossing_faces`); near a face that crosses another the mesh vertices are frozen
    and the contraction runs again.
@@ -101,6 +105,18 @@ def _grid_add(fi, F, P, grid):
                 head[c] = u
                 used[0] = u + 1
     return lo, g, dims, head, nface, nnext, nver, fver, used
+
+
+@numba.njit(cache=True)
+def _new_grid(F, P, lo, g, dims):
+    """The grid of :func:`_grid_add` holding every face of ``F``."""
+    nf = F.shape[0]
+    grid = (lo, g, dims, np.full(dims[0] * dims[1] * dims[2], -1, np.int64),
+            np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64),
+            np.zeros(nf, np.int64), np.zeros(1, np.int64))  # fmt: skip
+    for i in range(nf):
+        grid = _grid_add(i, F, P, grid)
+    return grid
 
 
 @numba.njit(cache=True)
@@ -302,11 +318,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     nf = F.shape[0]
     falive = np.ones(nf, np.bool_)
     vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
-    grid = (lo, g, dims, np.full(dims[0] * dims[1] * dims[2], -1, np.int64),
-            np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64),
-            np.zeros(nf, np.int64), np.zeros(1, np.int64))  # fmt: skip
-    for i in range(nf):
-        grid = _grid_add(i, F, P, grid)
+    grid = _new_grid(F, P, lo, g, dims)
     skip = np.zeros(nf, np.int64)
     seen = np.zeros(nf + 1, np.int64)
     q = 0
@@ -449,9 +461,20 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     return root, valive, falive, nflip
 
 
+@numba.njit(cache=True, inline="always")
+def _cos_max(p, q, r):
+    """The cosine of triangle pqr's smallest angle."""
+    out = -1.0
+    for x, y, z in ((p, q, r), (q, r, p), (r, p, q)):
+        u, w = _sub(y, x), _sub(z, x)
+        den = np.sqrt(_dot(u, u) * _dot(w, w))
+        out = max(out, _dot(u, w) / den if den > 0.0 else 1.0)
+    return out
+
+
 @numba.njit(cache=True)
 def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid):
-    """Delaunay flips (step 4) of the live faces, in place. The vertex-face lists gain the
+    """The flips of step 4 on the live faces, in place. The vertex-face lists gain the
     new incidences but keep stale ones (rebuild them before collapsing)."""
     nv = P.shape[0]
     he = dict()
@@ -480,20 +503,19 @@ def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scal
         if frozen[a] or frozen[b] or frozen[c] or frozen[d]:
             continue
         pa, pb, pc, pd = _pt(P, a), _pt(P, b), _pt(P, c), _pt(P, d)
-        u1, w1 = _sub(pa, pc), _sub(pb, pc)
-        u2, w2 = _sub(pb, pd), _sub(pa, pd)
-        c1 = _dot(u1, w1) / np.sqrt(_dot(u1, u1) * _dot(w1, w1))
-        c2 = _dot(u2, w2) / np.sqrt(_dot(u2, u2) * _dot(w2, w2))
-        if np.arccos(min(1.0, max(-1.0, c1))) + np.arccos(min(1.0, max(-1.0, c2))) <= np.pi + 1e-9:
-            continue
+        if (
+            max(_cos_max(pa, pc, pd), _cos_max(pb, pd, pc))
+            >= max(_cos_max(pc, pa, pb), _cos_max(pd, pb, pa)) - 1e-12
+        ):
+            continue  # the flip must raise the pair's smallest angle
         nf0 = _normal(P, c, a, b)
         ng0 = _normal(P, d, b, a)
         n1 = _normal(P, c, a, d)
         n2 = _normal(P, d, b, c)
-        if (_dot(nf0, ng0) < _FLAT * np.sqrt(_dot(nf0, nf0) * _dot(ng0, ng0))
-                or _dot(n1, n2) < _FLAT * np.sqrt(_dot(n1, n1) * _dot(n2, n2))
-                or _dot(n1, nf0) <= 0.0 or _dot(n2, ng0) <= 0.0):  # fmt: skip
-            continue
+        no = (nf0[0] + ng0[0], nf0[1] + ng0[1], nf0[2] + ng0[2])  # the old pair's normal
+        if (_dot(n1, n2) < _FLAT * np.sqrt(_dot(n1, n1) * _dot(n2, n2))
+                or _dot(n1, no) <= 0.0 or _dot(n2, no) <= 0.0):  # fmt: skip
+            continue  # the new pair must be flat (the old one may fold: a sliver's normal)
         new[0, 0], new[0, 1], new[0, 2] = c, a, d
         new[1, 0], new[1, 1], new[1, 2] = d, b, c
         q += 1
@@ -530,6 +552,17 @@ def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scal
         stack.append((min(d, b), max(d, b)))
         stack.append((min(b, c), max(b, c)))
     return nflip, grid
+
+
+@numba.njit(cache=True)
+def _reflip(P, F, frozen, scale, lo, g, dims):
+    """Step 4's flips of the whole mesh (P, F), in place (after :func:`_split_in`)."""
+    falive = np.ones(F.shape[0], np.bool_)
+    vhead, vtail, vf, vn, used = _vertex_faces(F, falive, P.shape[0])
+    grid = _new_grid(F, P, lo, g, dims)
+    skip = np.zeros(F.shape[0], np.int64)
+    seen = np.zeros(F.shape[0] + 1, np.int64)
+    return _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, 0, scale, grid)[0]
 
 
 def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -583,6 +616,9 @@ def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np
         )
         F = F[falive]
         root, P, F = _split_in(root, P, F, S, scale)
+        if len(P) > nv:  # seeds split into faces: flip around them
+            flips += _reflip(P, F, np.concatenate([frozen, np.zeros(len(P) - nv, bool)]),
+                             scale, lo, g, dims)  # fmt: skip
         bad = crossing_faces(P, F)
         if not bad.any() or rnd == rounds:
             break
@@ -629,7 +665,7 @@ def _split_in(root, P, F, S, scale):
     added = []
     for i, s in enumerate(todo):
         v = len(P) - len(todo) + i
-        for f in tree.query(S[s], k=min(8, len(F)))[1]:
+        for f in np.atleast_1d(tree.query(S[s], k=min(128, len(F)))[1]):
             x, y, z = F[f]
             new = np.array([[x, y, v], [y, z, v], [z, x, v]], np.int64)
             tri = P[F[f]]

@@ -12,13 +12,14 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from test_refine import DATA, headsq_closed, random_field, topology
 
 import isojax
-from isojax._contract import contract
+from isojax._contract import _reflip, contract
 from isojax._embed import crossing_faces
 
 
@@ -122,6 +123,32 @@ def test_crossing_faces_is_exact():
     folded = np.array([[0, 1, 2], [1, 0, 7]])  # 7 lies (numerically) in the plane, over 2's side
     P[7] = [0.5, 0.5, 0.0]
     assert crossing_faces(P, folded).all()
+
+
+@pytest.mark.parametrize(
+    "b, c, d, flips",
+    [
+        (1.0, (0.5, 0.05, 0.05), (0.5, -0.8, 0.0), True),  # a sliver folded 45 deg
+        (3.0, (1.5, 0.5, 0.5), (1.5, -0.5, 0.5), False),  # a valley: the new pair folds 37 deg
+    ],
+)
+def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
+    """Two triangles on edge AB. A sliver (8 deg, its normal 45 deg from its neighbour's, so
+    the old pair is not flat) is flipped: the new pair is flat to 10 deg and its smallest
+    angle is 32 deg. Negative control: in a valley the flip would raise the smallest angle
+    (25 to 35 deg) but fold the new pair 37 deg, off the surface: no flip."""
+    P = np.array([(0.0, 0.0, 0.0), (b, 0.0, 0.0), c, d])
+    F = np.array([[0, 1, 2], [1, 0, 3]], np.int64)
+    before = F.copy()
+    lo = P.min(axis=0)
+    n = _reflip(P, F, np.zeros(4, bool), 4.0, lo, 1.0, np.array([4, 4, 4], np.int64))
+    assert n == int(flips)
+    if flips:
+        assert {frozenset(t) for t in F.tolist()} == {frozenset((2, 0, 3)), frozenset((3, 1, 2))}
+        a = np.degrees(trimesh.triangles.angles(P[F]))
+        assert a.min() > 30.0
+    else:
+        assert np.array_equal(F, before)
 
 
 def test_ct_bunny_default_mesh_has_the_exact_components():
