@@ -55,6 +55,7 @@ from ._embed import (
     _box,
     _crosses,
     _dot,
+    _min_angle,
     _normal,
     _pt,
     _sub,
@@ -461,17 +462,6 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     return root, valive, falive, nflip
 
 
-@numba.njit(cache=True, inline="always")
-def _cos_max(p, q, r):
-    """The cosine of triangle pqr's smallest angle."""
-    out = -1.0
-    for x, y, z in ((p, q, r), (q, r, p), (r, p, q)):
-        u, w = _sub(y, x), _sub(z, x)
-        den = np.sqrt(_dot(u, u) * _dot(w, w))
-        out = max(out, _dot(u, w) / den if den > 0.0 else 1.0)
-    return out
-
-
 @numba.njit(cache=True)
 def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid):
     """The flips of step 4 on the live faces, in place. The vertex-face lists gain the
@@ -502,10 +492,9 @@ def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scal
             continue
         if frozen[a] or frozen[b] or frozen[c] or frozen[d]:
             continue
-        pa, pb, pc, pd = _pt(P, a), _pt(P, b), _pt(P, c), _pt(P, d)
         if (
-            max(_cos_max(pa, pc, pd), _cos_max(pb, pd, pc))
-            >= max(_cos_max(pc, pa, pb), _cos_max(pd, pb, pa)) - 1e-12
+            min(_min_angle(P, c, a, d), _min_angle(P, d, b, c))
+            <= min(_min_angle(P, c, a, b), _min_angle(P, d, b, a)) + 1e-12
         ):
             continue  # the flip must raise the pair's smallest angle
         nf0 = _normal(P, c, a, b)

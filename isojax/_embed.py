@@ -44,6 +44,17 @@ def _normal(P, t0, t1, t2):
     return _cross(_sub(_pt(P, t1), a), _sub(_pt(P, t2), a))
 
 
+@numba.njit(cache=True, nogil=True)
+def _min_angle(P, a, b, c):
+    """The smallest angle (radians) of the triangle of points ``a``, ``b``, ``c`` of ``P``."""
+    best = 4.0
+    for x, y, z in ((a, b, c), (b, c, a), (c, a, b)):
+        e1, e2 = _sub(_pt(P, y), _pt(P, x)), _sub(_pt(P, z), _pt(P, x))
+        cs = _dot(e1, e2) / max(np.sqrt(_dot(e1, e1) * _dot(e2, e2)), 1e-300)
+        best = min(best, np.arccos(min(1.0, max(-1.0, cs))))
+    return best
+
+
 @numba.njit(cache=True)
 def _seg_hits(p, q, a, b, c, tol):
     """Segment pq meets the closed triangle abc at a point that is not within ``tol`` of a

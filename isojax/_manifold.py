@@ -45,6 +45,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ._embed import _min_angle
+
 __all__ = ["manifold_faces"]
 
 _GENTLE = 8  # rounds of gentle repairs at failing vertices (smaller pieces move)
@@ -400,18 +402,6 @@ def _mesh_bad(faces, n):
         if seen != k:
             bad[v] = True
     return bad
-
-
-@numba.njit(cache=True, nogil=True)
-def _min_angle(p, a, b, c):
-    tri = np.array([a, b, c, a, b])
-    best = 4.0
-    for k in range(3):
-        e1 = p[tri[k + 1]] - p[tri[k]]
-        e2 = p[tri[k + 2]] - p[tri[k]]
-        cs = np.dot(e1, e2) / max(np.sqrt(np.dot(e1, e1) * np.dot(e2, e2)), 1e-300)
-        best = min(best, np.arccos(min(1.0, max(-1.0, cs))))
-    return best
 
 
 @numba.njit(cache=True, nogil=True)
