@@ -18,27 +18,27 @@ _OVERLAP = -1.0 + 1e-12  # cos of a fold that overlaps: the certificate's
 _EPS = 1e-9  # relative slack of the intersection tests (conservative: touching counts)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _pt(P, i):
     return (P[i, 0], P[i, 1], P[i, 2])
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _sub(u, w):
     return (u[0] - w[0], u[1] - w[1], u[2] - w[2])
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _cross(u, w):
     return (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _dot(u, w):
     return u[0] * w[0] + u[1] * w[1] + u[2] * w[2]
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _normal(P, t0, t1, t2):
     a = _pt(P, t0)
     return _cross(_sub(_pt(P, t1), a), _sub(_pt(P, t2), a))
@@ -87,7 +87,7 @@ def _seg_hits(p, q, a, b, c, tol):
     return True
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _one_side(P, s, n, t, tol):
     """The vertices of t not shared with s lie strictly on one side of s's plane (normal
     ``n``, of length ``ln``)."""
@@ -136,7 +136,7 @@ def _tri_cross(P, s, t, tol, fold):
     return _crosses(P, s, _normal(P, s[0], s[1], s[2]), t, _normal(P, t[0], t[1], t[2]), tol, fold)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _box(P, t, pad):
     return (min(P[t[0], 0], P[t[1], 0], P[t[2], 0]) - pad,
             min(P[t[0], 1], P[t[1], 1], P[t[2], 1]) - pad,
@@ -146,7 +146,7 @@ def _box(P, t, pad):
             max(P[t[0], 2], P[t[1], 2], P[t[2], 2]) + pad)  # fmt: skip
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _apart(u, w):
     return (u[3] < w[0] or w[3] < u[0] or u[4] < w[1] or w[4] < u[1]
             or u[5] < w[2] or w[5] < u[2])  # fmt: skip

@@ -46,12 +46,12 @@ MAX_LAM = 128.0  # at most 7 radius classes: 3 key bits
 _PREFILTER = 4096  # darts from which add() first drops, in parallel, those existing samples reject
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _key(cls, i, j, k):
     return (cls << 60) | ((i + _OFF) << 40) | ((j + _OFF) << 20) | (k + _OFF)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _find(keys, key):
     """Slot of ``key`` in the open-addressing table, or the empty slot it would take."""
     mask = keys.shape[0] - 1
@@ -61,7 +61,7 @@ def _find(keys, key):
     return h
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _cell(x, o, inv):
     return int(math.floor((x - o) * inv))
 
@@ -89,7 +89,7 @@ def _rehash(keys, head, nxt, pts, cls, n, o, inv):
         _insert(keys, head, nxt, pts, cls, q, o, inv)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _any(keys, head, nxt, pts, rad, o, iv, k, x, y, z, hx, hy, hz, reach, rmin, factor, strict):
     """Whether a sample ``q`` of class ``k`` in the cells within ``reach`` of ``(x, y, z)``
     has ``sum((|q - x| + h)^2) < max(rmin, r_q)^2 factor`` (``<=`` unless ``strict``)."""
@@ -112,7 +112,7 @@ def _any(keys, head, nxt, pts, rad, o, iv, k, x, y, z, hx, hy, hz, reach, rmin, 
     return False
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _conflicts(keys, head, nxt, pts, rad, o, inv, upper, eps, x, y, z, rp):
     """Whether a dart at ``(x, y, z)`` with radius ``rp`` conflicts with a sample:
     ``|d - q|^2 < max(r_d, r_q)^2 (1 + eps)``. Class ``c`` holds radii up to
@@ -154,7 +154,7 @@ def _free(cand, crad, keys, head, nxt, pts, rad, o, inv, upper, eps):
     return out
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _covered_by_one(keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo):
     """Whether one sample covers the box (centre ``c``, half-edges ``h``) under the
     adaptive rule: its farthest corner within ``max(r_q, rlo)``; the classes of
@@ -166,7 +166,7 @@ def _covered_by_one(keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, h
     return False
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _rlo(frad, i, r):
     """Box ``i``'s smallest radius: the least of its corners' ``frad``, or ``r``."""
     if not frad.shape[0]:
@@ -177,7 +177,7 @@ def _rlo(frad, i, r):
     return rlo
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _box_covered(o0, o1, o2, h0, h1, h2, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Whether one disk covers the box of corner ``o`` and half-edges ``h`` whose
     smallest radius is ``rlo``."""
@@ -187,7 +187,7 @@ def _box_covered(o0, o1, o2, h0, h1, h2, rlo, keys, head, nxt, pts, rad, o, inv,
     )  # fmt: skip
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
     return _box_covered(
         org[i, 0], org[i, 1], org[i, 2], 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2],
@@ -235,7 +235,7 @@ def _covered_blocks(perm, starts, blo, bhi, org, size, frad, r, keys, head, nxt,
 _K = 8  # samples listed per fragment for its children's covering tests
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _bisector_gap(ax, ay, az, bx, by, bz, x, y, z):
     """``|x - a|^2 - |x - b|^2``: linear in ``x``, 0 on the bisector plane."""
     return (
@@ -246,7 +246,7 @@ def _bisector_gap(ax, ay, az, bx, by, bz, x, y, z):
     )
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _pair_covers(pts, a, b, cx, cy, cz, hx, hy, hz, lim):
     """Whether the disks of samples ``a`` and ``b`` (radius ``sqrt(lim)``) together
     cover the box (centre ``c``, half-edges ``h``): exactly.
@@ -295,7 +295,7 @@ def _pair_covers(pts, a, b, cx, cy, cz, hx, hy, hz, lim):
     return True
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _pairs_cover(pts, row, n, cx, cy, cz, hx, hy, hz, lim):
     """Whether two of the samples ``row[:n]`` together cover the box."""
     for i in range(n):
@@ -305,7 +305,7 @@ def _pairs_cover(pts, row, n, cx, cy, cz, hx, hy, hz, lim):
     return False
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
     """Whether one sample covers the box (centre ``c``, half-edges ``h``); if not,
     ``row`` lists the samples within ``r + |h| / 2`` of ``c`` (``row[0] == -2``:
@@ -407,7 +407,7 @@ def _split(vals, frad, org, size, nb, keys, head, nxt, pts, rad, o, inv, upper, 
     return res_v, res_r, res_o, res_s
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _fill27(row, g):
     """The 27-grid of a box's 8 corner values (as :func:`isojax._gapfill.grid27`)."""
     for c in range(8):

@@ -10,7 +10,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _find(keys, key):
     i = np.searchsorted(keys, key)
     if i < keys.shape[0] and keys[i] == key:
@@ -47,12 +47,12 @@ def _cubic(f, u0, v0, w0, du, dv, dw):
     return p0, p1, p2, p3
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _poly(p0, p1, p2, p3, s):
     return p0 + s * (p1 + s * (p2 + s * p3))
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def roots01(a, b, c, out, m):
     """Append the roots in (0, 1) of ``a t^2 + b t + c`` to ``out[m:]``, sorted and distinct
     (a double root is left out); returns the new count."""
@@ -122,7 +122,7 @@ def _first_root(p0, p1, p2, p3):
     return -1.0
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _dda_axis(tmax):
     """The axis whose voxel boundary the DDA walk crosses next."""
     k = 0
@@ -133,7 +133,7 @@ def _dda_axis(tmax):
     return k
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _cell_row(keys, dims, i, j, l):
     """Table row of voxel ``(i, j, l)``, or -1 (outside the grid, or not a boundary cell)."""
     if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= l < dims[2]:

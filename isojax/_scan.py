@@ -12,7 +12,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _cell_hits(values, i, j, k, c):
     lo = hi = np.float32(values[i, j, k])
     for di in range(2):

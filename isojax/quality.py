@@ -416,7 +416,7 @@ def _edges(f):
 # --------------------------------------------------------------------------- distances
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _seg_sq(px, py, pz, ax, ay, az, bx, by, bz):
     ux, uy, uz = bx - ax, by - ay, bz - az
     den = ux * ux + uy * uy + uz * uz
@@ -483,7 +483,7 @@ def _tri_sq(p, t, degenerate):
     return dx * dx + dy * dy + dz * dz
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _visit(p, tri, deg, start, items, c, best):
     for s in range(start[c], start[c + 1]):
         t = items[s]

@@ -213,7 +213,7 @@ def _column_lists(tri, origin, h, nx, ny):
     return start, items
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _before(p, q):
     """p < q lexicographically in (x, y, z)."""
     if p[0] != q[0]:
@@ -223,7 +223,7 @@ def _before(p, q):
     return p[2] < q[2]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _side(p, q, x, y):
     """(sign, value) of orient2d(p, q, column) with the column at (x + ε, y + ε²), ε → 0+.
 

@@ -57,7 +57,7 @@ FACES = np.array(
 )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _root(parent, a):
     while parent[a] != a:
         parent[a] = parent[parent[a]]
@@ -65,7 +65,7 @@ def _root(parent, a):
     return a
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _join(parent, a, b):
     ra, rb = _root(parent, a), _root(parent, b)
     if ra != rb:
