@@ -267,6 +267,9 @@ def restricted_delaunay(
         then Delaunay flips): closed, embedded and of marching cubes' topology, whatever
         the sampling density. Its faces are not restricted Delaunay (``repaired`` is True
         for all) and its extra vertices are marching-cubes vertices (surface points).
+        Where a component of marching cubes is nearest to no sample (a blob below ``r``:
+        every CT scan), the restricted Delaunay mesh cannot have that topology and is not
+        built.
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -334,25 +337,31 @@ def restricted_delaunay(
     def near_box(x):
         return _R.near_open_side(x, cells.org0, cells.hi, sides, margin)
 
-    fc = _triangulate(pts, rho, uniform, cells, sign)
     report = None
     manifold = repair and not sides.any()  # a closed surface
-    if refine:
-        limit = _check_max_points(max_points, n)
-        pts, fc, report = _refine_loop(
-            pts, rho, fc, cells, sign, near_box, surf, inside, limit, manifold
-        )
-    elif manifold:
-        fc, moved, attached = _made_manifold(pts, fc)
-        report = dict(moved_tetrahedra=moved, attached=attached)
-    faces, xs = fc.faces, fc.crossings
-    repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
-    if exact and manifold and not refine:
-        pts, faces, more = _exact(pts, faces, surf, inside, near_box)
-        report.update(more)
-        if more["method"] != "restricted Delaunay":
-            xs = pts[faces].mean(axis=1)
-            repaired = np.ones(len(faces), bool)
+    exact = exact and manifold and not refine
+    mc, ref = _reference(surf, inside, n) if exact else (None, None)
+    if exact and not _every_part_sampled(mc, pts):
+        # the restricted Delaunay mesh lacks a component: contract without trying it
+        pts, faces, report = _contracted(pts, mc, ref, near_box)
+    else:
+        fc = _triangulate(pts, rho, uniform, cells, sign)
+        if refine:
+            limit = _check_max_points(max_points, n)
+            pts, fc, report = _refine_loop(
+                pts, rho, fc, cells, sign, near_box, surf, inside, limit, manifold
+            )
+        elif manifold:
+            fc, moved, attached = _made_manifold(pts, fc)
+            report = dict(moved_tetrahedra=moved, attached=attached)
+        faces, xs = fc.faces, fc.crossings
+        repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
+        if exact:
+            pts, faces, more = _exact(pts, faces, mc, ref, near_box)
+            report.update(more)
+    if report is not None and report.get("method") == "contracted marching cubes":
+        xs = pts[faces].mean(axis=1)
+        repaired = np.ones(len(faces), bool)
 
     mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
     mesh.metadata.update(_topology(faces, pts.shape[0], pts, near_box))
@@ -372,27 +381,51 @@ def restricted_delaunay(
     return _frame.mesh_to_world(frame, mesh, vertices=world)
 
 
-def _exact(pts, faces, surf, inside, near_box):
-    """(points, faces, report): the restricted Delaunay mesh if it has the topology of the
-    surface's marching-cubes mesh (module ``_contract``), else that mesh contracted onto
-    the samples. Marching cubes is refined (at most 3 fine cells per voxel edge) until it
-    has 3 vertices per sample, so that every sample finds a vertex of its own. (Refining
-    further where a tunnel is left unembedded, ``isojax._mc33``, fixed 7 of the bunny's 8 at
-    4x the time and twice the vertices left: not done.)"""
-    from ._contract import contract
+def _reference(surf, inside, n):
+    """(marching cubes, its topology): :func:`isojax.marching_cubes` of the surface in the
+    samples' (cells') frame, refined (at most 3 fine cells per voxel edge) until it has 3
+    vertices per sample, so that every sample finds a vertex of its own. (Refining further
+    where a tunnel is left unembedded, ``isojax._mc33``, fixed 7 of the bunny's 8 at 4x the
+    time and twice the vertices left: not done.)"""
     from .quality import _components, marching_cubes
 
-    aligned = dataclasses.replace(surf, frame=None)  # the samples' (cells') frame
-    n = pts.shape[0]
+    aligned = dataclasses.replace(surf, frame=None)
     r = 1
     mc = marching_cubes(aligned, refine=1, inside=inside)
-
     while r < 3 and len(mc.vertices) < 3 * n:
         r += 1
         mc = marching_cubes(aligned, refine=r, inside=inside)
     ref = dict(euler=int(mc.euler_number), refine=r)
     ref["unembedded_tunnels"] = int(mc.metadata["unembedded_tunnels"])
     ref["components"] = _components(mc.edges, len(mc.vertices), np.unique(mc.faces))
+    return mc, ref
+
+
+def _every_part_sampled(mc, pts) -> bool:
+    """Every component of ``mc`` holds the nearest vertex of some sample. Where one does not
+    (a blob smaller than ``r``, which no sample reached), the restricted Delaunay mesh,
+    whose vertices are the samples, cannot have the surface's topology."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    v, f = np.asarray(mc.vertices), np.asarray(mc.faces)
+    e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    k, comp = connected_components(
+        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))), directed=False
+    )
+    hit = np.zeros(k, bool)
+    hit[comp[cKDTree(v).query(pts)[1]]] = True
+    return bool(hit[comp[np.unique(f)]].all())
+
+
+def _exact(pts, faces, mc, ref, near_box):
+    """(points, faces, report): the restricted Delaunay mesh if it has the topology of the
+    surface's marching-cubes mesh ``mc`` (:func:`_reference`), else that mesh contracted
+    onto the samples (module ``_contract``)."""
+    from .quality import _components
+
+    n = pts.shape[0]
     top = _topology(faces, n, pts, near_box)
     comps = _components(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), n, np.unique(faces))
     if (top["boundary_edges"] == 0 and top["non_manifold_edges"] == 0
@@ -402,6 +435,15 @@ def _exact(pts, faces, surf, inside, near_box):
             method="restricted Delaunay", reference=ref, components=comps, inserted=0,
             embedded=True, certified=ref["unembedded_tunnels"] == 0,
         )  # fmt: skip
+    return _contracted(pts, mc, ref, near_box)
+
+
+def _contracted(pts, mc, ref, near_box):
+    """(points, faces, report): ``mc`` contracted onto the samples ``pts``."""
+    from ._contract import contract
+    from .quality import _components
+
+    n = pts.shape[0]
     v, f, info = contract(mc.vertices, mc.faces, pts)
     top = _topology(f, len(v), v, near_box)
     comps = _components(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), len(v), np.unique(f))

@@ -174,3 +174,45 @@ def test_ct_bunny_default_mesh_has_the_exact_components():
     assert md["isolated_vertices"] <= 0.005 * len(pd.points)
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
+
+
+def _sphere_and_blob():
+    """A sphere (radius 7.7 voxels) and a blob (radius 1) 1.5 voxels off it, closed, level 0."""
+    x = np.arange(32.0)[:, None, None], np.arange(32.0)[None, :, None], np.arange(32.0)[None, None]
+    ball = np.sqrt((x[0] - 14) ** 2 + (x[1] - 16) ** 2 + (x[2] - 16) ** 2) - 7.7
+    blob = np.sqrt((x[0] - 24.2) ** 2 + (x[1] - 16) ** 2 + (x[2] - 16) ** 2) - 1.0
+    return isojax.isosurface(isojax.Volume(np.minimum(ball, blob)), 0.0)
+
+
+def test_an_unsampled_blob_skips_the_restricted_delaunay_mesh(monkeypatch):
+    """Where a marching-cubes component is nearest to no sample (a blob within r of another
+    part, which maximality lets go unsampled), the restricted Delaunay mesh cannot have the
+    surface's topology: the default mesh contracts marching cubes without building it, and
+    has both components. Negative control: where the blob has a sample, it is built."""
+    import isojax.delaunay as D
+
+    surf = _sphere_and_blob()
+    mc = isojax.marching_cubes(surf, refine=1)
+    far = np.asarray(mc.vertices)[:, 0] > 22.5  # the blob's vertices
+    unsampled = sampled = None
+    for k in range(20):
+        pd, _ = isojax.poisson_disk(jax.random.key(k), surf, radius=0.15)
+        on_blob = (np.asarray(pd.points)[:, 0] > 22.5).any()
+        every = D._every_part_sampled(mc, np.asarray(pd.points))
+        assert every or not on_blob  # a blob with a sample is never read as unsampled
+        if on_blob and sampled is None:
+            sampled = pd
+        if not every and unsampled is None:
+            unsampled = pd
+    assert unsampled is not None and sampled is not None and far.any()
+
+    def no_triangulation(*args):
+        raise AssertionError("built the restricted Delaunay mesh")
+
+    monkeypatch.setattr(D, "_triangulate", no_triangulation)
+    mesh = isojax.restricted_delaunay(unsampled, surf)
+    assert mesh.metadata["method"] == "contracted marching cubes"
+    assert mesh.metadata["components"] == 2 and mesh.metadata["certified"]
+    assert mesh.is_watertight and topology(np.asarray(mesh.faces), len(mesh.vertices)) == (2, 4)
+    with pytest.raises(AssertionError, match="built the restricted Delaunay"):
+        isojax.restricted_delaunay(sampled, surf)
