@@ -267,9 +267,9 @@ def restricted_delaunay(
         then Delaunay flips): closed, embedded and of marching cubes' topology, whatever
         the sampling density. Its faces are not restricted Delaunay (``repaired`` is True
         for all) and its extra vertices are marching-cubes vertices (surface points).
-        Where a component of marching cubes is nearest to no sample (a blob below ``r``:
-        every CT scan), the restricted Delaunay mesh cannot have that topology and is not
-        built.
+        Where a component of marching cubes is nearest to no sample (a blob within ``r`` of
+        another part, which a maximal sampling may leave without one: the CT scans), the
+        restricted Delaunay mesh cannot have that topology and is not built.
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -403,8 +403,10 @@ def _reference(surf, inside, n):
 
 def _every_part_sampled(mc, pts) -> bool:
     """Every component of ``mc`` holds the nearest vertex of some sample. Where one does not
-    (a blob smaller than ``r``, which no sample reached), the restricted Delaunay mesh,
-    whose vertices are the samples, cannot have the surface's topology."""
+    (a blob within ``r`` of another part, which no sample reached), the restricted Delaunay
+    mesh, whose vertices are the samples, cannot have the surface's topology. (A sample
+    nearest to another part's vertex only makes this say True: then the mesh is built and
+    compared, as before.)"""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
