@@ -90,9 +90,21 @@ def _rehash(keys, head, nxt, pts, cls, n, o, inv):
 
 
 @numba.njit(cache=True, nogil=True)
+def _near(pts, rad, q, x, y, z, hx, hy, hz, rmin, factor, strict):
+    """Whether sample ``q`` has ``sum((|q - x| + h)^2) < max(rmin, r_q)^2 factor``
+    (``<=`` unless ``strict``)."""
+    fx = abs(pts[q, 0] - x) + hx
+    fy = abs(pts[q, 1] - y) + hy
+    fz = abs(pts[q, 2] - z) + hz
+    m = max(rmin, rad[q])
+    d2, lim = fx * fx + fy * fy + fz * fz, m * m * factor
+    return d2 < lim or (not strict and d2 == lim)
+
+
+@numba.njit(cache=True, nogil=True)
 def _any(keys, head, nxt, pts, rad, o, iv, k, x, y, z, hx, hy, hz, reach, rmin, factor, strict):
-    """Whether a sample ``q`` of class ``k`` in the cells within ``reach`` of ``(x, y, z)``
-    has ``sum((|q - x| + h)^2) < max(rmin, r_q)^2 factor`` (``<=`` unless ``strict``)."""
+    """A sample ``q`` of class ``k`` in the cells within ``reach`` of ``(x, y, z)`` that
+    is :func:`_near`, or -1."""
     for a in range(_cell(x - reach, o[0], iv), _cell(x + reach, o[0], iv) + 1):
         for b in range(_cell(y - reach, o[1], iv), _cell(y + reach, o[1], iv) + 1):
             for c in range(_cell(z - reach, o[2], iv), _cell(z + reach, o[2], iv) + 1):
@@ -101,15 +113,10 @@ def _any(keys, head, nxt, pts, rad, o, iv, k, x, y, z, hx, hy, hz, reach, rmin, 
                     continue
                 q = head[s]
                 while q >= 0:
-                    fx = abs(pts[q, 0] - x) + hx
-                    fy = abs(pts[q, 1] - y) + hy
-                    fz = abs(pts[q, 2] - z) + hz
-                    m = max(rmin, rad[q])
-                    d2, lim = fx * fx + fy * fy + fz * fz, m * m * factor
-                    if d2 < lim or (not strict and d2 == lim):
-                        return True
+                    if _near(pts, rad, q, x, y, z, hx, hy, hz, rmin, factor, strict):
+                        return q
                     q = nxt[q]
-    return False
+    return -1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -122,7 +129,7 @@ def _conflicts(keys, head, nxt, pts, rad, o, inv, upper, eps, x, y, z, rp):
     for k in range(upper.shape[0] - 1, -1, -1):
         reach = max(rp, upper[k]) * (1 + eps)
         if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True):  # fmt: skip
+                x, y, z, 0.0, 0.0, 0.0, reach, rp, 1 + eps, True) >= 0:  # fmt: skip
             return True
     return False
 
@@ -155,15 +162,19 @@ def _free(cand, crad, keys, head, nxt, pts, rad, o, inv, upper, eps):
 
 
 @numba.njit(cache=True, nogil=True)
-def _covered_by_one(keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo):
-    """Whether one sample covers the box (centre ``c``, half-edges ``h``) under the
-    adaptive rule: its farthest corner within ``max(r_q, rlo)``; the classes of
-    large disks, which cover most, are tried first."""
+def _covered_by_one(keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo,
+                    hint):  # fmt: skip
+    """A sample that covers the box (centre ``c``, half-edges ``h``) under the adaptive
+    rule, its farthest corner within ``max(r_q, rlo)``, or -1. Sample ``hint`` is tried
+    first where it is one (>= 0), then the classes of large disks, which cover most."""
+    if hint >= 0 and _near(pts, rad, hint, cx, cy, cz, hx, hy, hz, rlo, 1 - eps, False):
+        return hint
     for k in range(upper.shape[0] - 1, -1, -1):
-        if _any(keys, head, nxt, pts, rad, o, inv[k], k,
-                cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False):  # fmt: skip
-            return True
-    return False
+        q = _any(keys, head, nxt, pts, rad, o, inv[k], k,
+                 cx, cy, cz, hx, hy, hz, max(upper[k], rlo), rlo, 1 - eps, False)  # fmt: skip
+        if q >= 0:
+            return q
+    return -1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -178,20 +189,21 @@ def _rlo(frad, i, r):
 
 
 @numba.njit(cache=True, nogil=True)
-def _box_covered(o0, o1, o2, h0, h1, h2, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps):
-    """Whether one disk covers the box of corner ``o`` and half-edges ``h`` whose
-    smallest radius is ``rlo``."""
+def _box_covered(o0, o1, o2, h0, h1, h2, rlo, keys, head, nxt, pts, rad, o, inv, upper, eps,
+                 hint):  # fmt: skip
+    """A disk that covers the box of corner ``o`` and half-edges ``h`` whose smallest
+    radius is ``rlo`` (:func:`_covered_by_one`), or -1."""
     return _covered_by_one(
         keys, head, nxt, pts, rad, o, inv, upper, eps, o0 + h0, o1 + h1, o2 + h2,
-        h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7), rlo,
+        h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7), rlo, hint,
     )  # fmt: skip
 
 
 @numba.njit(cache=True, nogil=True)
-def _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
+def _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps, hint):
     return _box_covered(
         org[i, 0], org[i, 1], org[i, 2], 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2],
-        _rlo(frad, i, r), keys, head, nxt, pts, rad, o, inv, upper, eps,
+        _rlo(frad, i, r), keys, head, nxt, pts, rad, o, inv, upper, eps, hint,
     )  # fmt: skip
 
 
@@ -199,11 +211,22 @@ def _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, uppe
 def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper, eps):
     """Boxes one disk covers under the adaptive rule: a sample ``q`` whose farthest
     box corner is within ``max(r_q, rlo)``, ``rlo`` the box's smallest radius (the
-    least of its corners' ``frad`` (F, 8), or ``r`` where ``frad`` is empty)."""
+    least of its corners' ``frad`` (F, 8), or ``r`` where ``frad`` is empty). Runs of
+    boxes go to a core each, and the disk that covered a box is tried first on the
+    next."""
     f = org.shape[0]
     out = np.zeros(f, np.bool_)
-    for i in numba.prange(f):
-        out[i] = _cell_covered(org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps)
+    nchunk = min(f, 64)
+    bounds = np.linspace(0, f, nchunk + 1).astype(np.int64)
+    for t in numba.prange(nchunk):
+        last = -1
+        for i in range(bounds[t], bounds[t + 1]):
+            q = _cell_covered(
+                org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps, last
+            )
+            out[i] = q >= 0
+            if q >= 0:
+                last = q
     return out
 
 
@@ -220,15 +243,22 @@ def _covered_blocks(perm, starts, blo, bhi, org, size, frad, r, keys, head, nxt,
         for m in range(starts[b], starts[b + 1]):
             rlo = min(rlo, _rlo(frad, perm[m], r))
         lo, hi = blo[b], bhi[b]
-        whole = _box_covered(
+        last = _box_covered(
             lo[0], lo[1], lo[2], 0.5 * (hi[0] - lo[0]), 0.5 * (hi[1] - lo[1]),
-            0.5 * (hi[2] - lo[2]), rlo, keys, head, nxt, pts, rad, o, inv, upper, eps,
+            0.5 * (hi[2] - lo[2]), rlo, keys, head, nxt, pts, rad, o, inv, upper, eps, -1,
         )  # fmt: skip
+        whole = last >= 0
         for m in range(starts[b], starts[b + 1]):
             i = perm[m]
-            out[i] = whole or _cell_covered(
-                org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps
+            if whole:
+                out[i] = True
+                continue
+            q = _cell_covered(
+                org, size, frad, i, r, keys, head, nxt, pts, rad, o, inv, upper, eps, last
             )
+            out[i] = q >= 0
+            if q >= 0:
+                last = q
     return out
 
 
@@ -306,15 +336,23 @@ def _pairs_cover(pts, row, n, cx, cy, cz, hx, hy, hz, lim):
 
 
 @numba.njit(cache=True, nogil=True)
-def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
-    """Whether one sample covers the box (centre ``c``, half-edges ``h``); if not,
-    ``row`` lists the samples within ``r + |h| / 2`` of ``c`` (``row[0] == -2``:
-    more than :data:`_K`; -1 ends a shorter list).
+def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row, hint):
+    """A sample that covers the box (centre ``c``, half-edges ``h``), trying sample
+    ``hint`` first where it is one (>= 0); else -2 where two listed samples cover it
+    together, or -1 where it is not covered. Then ``row`` lists the samples within
+    ``r + |h| / 2`` of ``c`` (``row[0] == -2``: more than :data:`_K`; -1 ends a shorter
+    list).
 
     A child's centre is within ``|h| / 2`` of its parent's, so a sample that
     covers a child is within ``r + |h| / 2`` of the parent's centre: the children
     try the list, or search the grid where it overflowed.
     """
+    if hint >= 0:
+        fx = abs(pts[hint, 0] - cx) + hx
+        fy = abs(pts[hint, 1] - cy) + hy
+        fz = abs(pts[hint, 2] - cz) + hz
+        if fx * fx + fy * fy + fz * fz <= lim:
+            return hint  # the loop below would find a cover too: it lies within reach
     r = math.sqrt(lim)
     reach = r + 0.5 * math.sqrt(hx * hx + hy * hy + hz * hz)
     reach2 = reach * reach
@@ -330,7 +368,7 @@ def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
                     dx, dy, dz = abs(pts[q, 0] - cx), abs(pts[q, 1] - cy), abs(pts[q, 2] - cz)
                     fx, fy, fz = dx + hx, dy + hy, dz + hz
                     if fx * fx + fy * fy + fz * fz <= lim:
-                        return True
+                        return q
                     if dx * dx + dy * dy + dz * dz <= reach2:
                         if listed < _K:
                             row[listed] = q
@@ -338,27 +376,36 @@ def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row):
                     q = nxt[q]
     if listed > _K:
         row[0] = -2
-        return False
+        return -1
     if listed < _K:
         row[listed] = -1
-    return _pairs_cover(pts, row, listed, cx, cy, cz, hx, hy, hz, lim)
+    return -2 if _pairs_cover(pts, row, listed, cx, cy, cz, hx, hy, hz, lim) else -1
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
     """The boxes no sample covers (their vals, org, size) and their sample lists
-    (:func:`_list_box`), on all cores."""
+    (:func:`_list_box`), on all cores. Runs of boxes go to a core each, and the sample
+    that covered a box is tried first on the next (neighbours in the voxels' and the
+    children's order: most often it covers that one too)."""
     f = org.shape[0]
     nb = np.empty((f, _K), np.int64)
     keep = np.zeros(f, np.bool_)
-    for i in numba.prange(f):
-        h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
-        keep[i] = not _list_box(
-            keys, head, nxt, pts, o, inv, lim,
-            org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2,
-            h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7),
-            nb[i],
-        )  # fmt: skip
+    nchunk = min(f, 64)
+    bounds = np.linspace(0, f, nchunk + 1).astype(np.int64)
+    for t in numba.prange(nchunk):
+        last = -1
+        for i in range(bounds[t], bounds[t + 1]):
+            h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
+            q = _list_box(
+                keys, head, nxt, pts, o, inv, lim,
+                org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2,
+                h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7),
+                nb[i], last,
+            )  # fmt: skip
+            keep[i] = q == -1
+            if q >= 0:
+                last = q
     idx = np.flatnonzero(keep)
     return vals[idx], org[idx], size[idx], nb[idx]
 
@@ -433,6 +480,7 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
     g = np.empty((3, 3, 3))
     gr = np.empty((3, 3, 3))
     m = 8 * i0
+    last = -1  # the disk that covered the last child (adaptive): tried first
     for i in range(i0, i1):
         _fill27(vals[i], g)
         if adaptive:
@@ -455,13 +503,17 @@ def _split_range(i0, i1, vals, frad, org, size, nb, keys, head, nxt, pts, rad, o
                 rlo = np.inf
                 for c in range(8):
                     rlo = min(rlo, gr[ez + (c >> 2), ey + ((c >> 1) & 1), ex + (c & 1)])
-                covered = _covered_by_one(
-                    keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo
-                )
+                q = _covered_by_one(
+                    keys, head, nxt, pts, rad, o, inv, upper, eps, cx, cy, cz, hx, hy, hz, rlo,
+                    last,
+                )  # fmt: skip
+                covered = q >= 0
+                if covered:
+                    last = q
             elif nb[i, 0] == -2:
                 reach = math.sqrt(lim)
                 covered = _any(keys, head, nxt, pts, rad, o, inv[0], 0,
-                               cx, cy, cz, hx, hy, hz, reach, r, 1 - eps, False)  # fmt: skip
+                               cx, cy, cz, hx, hy, hz, reach, r, 1 - eps, False) >= 0  # fmt: skip
             else:
                 listed = _K
                 for j in range(_K):

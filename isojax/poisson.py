@@ -491,6 +491,16 @@ def _split_live(run: _Run, fr: Fragments) -> Fragments:
     return _prune(run, split(fr))
 
 
+def _reprune(run: _Run, fr: Fragments) -> Fragments:
+    """:func:`_prune` of children from :func:`_split_live`, where it tried only some
+    samples: uniform radii on the grid, whose split tries those :meth:`GridPacking.prune`
+    listed (and the prune lists them for the next split). Otherwise every sample was
+    tried, and no fragment would be dropped."""
+    if isinstance(run.pack, GridPacking) and fr.rad is None:
+        return _prune(run, fr)
+    return fr
+
+
 def _gap_fill(run: _Run, weights: str, expect: float):
     """Darts into the uncovered fragments, then split them, until none is left.
 
@@ -505,7 +515,7 @@ def _gap_fill(run: _Run, weights: str, expect: float):
     fr = _prune_voxels(run, fr)
     while fr.n and fr.depth < depth0:
         # fresh nearest samples per level: a voxel's are poor ones for its far sub-boxes
-        fr = _prune(run, _split_live(run, fr))
+        fr = _reprune(run, _split_live(run, fr))
     history = [fr.n]
     iterations = 0
     max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash
@@ -527,7 +537,7 @@ def _gap_fill(run: _Run, weights: str, expect: float):
         # splitting on (without darts) keeps their number about the same while
         # they shrink onto the gaps, and spares one dart launch per level.
         while 0 < fr.n <= _TAIL and fr.depth < _MAX_DEPTH:
-            finer = _split_live(run, _prune(run, fr))
+            finer = _split_live(run, _reprune(run, fr))
             if finer.n > 2 * fr.n + 16:
                 break
             fr = finer
