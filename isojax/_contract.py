@@ -45,6 +45,7 @@ the angles are measured (docs/design.md §7).
 from __future__ import annotations
 
 import heapq
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -554,7 +555,37 @@ def _reflip(P, F, frozen, scale, lo, g, dims):
     return _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, 0, scale, grid)[0]
 
 
-def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np.ndarray, dict]:
+class Prepared(NamedTuple):
+    """A mesh's components and its vertices nearest to the seeds (:func:`prepare`)."""
+
+    ncomp: int
+    comp: np.ndarray  # (nv,) component of each vertex
+    tree: object  # scipy.spatial.cKDTree of the vertices
+    cand: np.ndarray  # (n, k) the k nearest vertices of each seed, nearest first
+
+
+def prepare(vertices, faces, seeds) -> Prepared:
+    """The components of the mesh and the :data:`_CANDIDATES` vertices nearest to each
+    seed, which :func:`contract` starts from."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, np.float64)
+    nv = V.shape[0]
+    e = np.asarray(faces, np.int64)[:, [0, 1, 2, 1, 2, 0]].reshape(-1, 2)
+    ncomp, comp = connected_components(
+        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)), directed=False
+    )
+    k = min(_CANDIDATES, nv)
+    tree = cKDTree(V)
+    cand = tree.query(np.asarray(seeds, np.float64), k=k)[1].reshape(len(seeds), k)
+    return Prepared(int(ncomp), comp.astype(np.int64), tree, cand.astype(np.int64))
+
+
+def contract(
+    vertices, faces, seeds, *, rounds: int = 8, prepared: Prepared | None = None
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """Contract a closed, embedded, oriented mesh onto ``seeds`` (points on its surface).
 
     Parameters
@@ -565,6 +596,7 @@ def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np
         docstring), and the whole result is then tested. Where a face crosses another, the
         mesh vertices within twice its size are frozen (neither moved nor collapsed) and
         the contraction is run again, at most ``rounds`` times.
+    prepared : :func:`prepare` of the same mesh and seeds, where the caller has it.
 
     Returns
     -------
@@ -576,21 +608,11 @@ def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np
     ``rounds``, ``frozen`` (mesh vertices frozen), ``components`` of the input and
     ``embedded`` (no face crosses another: the last test found none).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
-
     V = np.array(vertices, np.float64)
     F0 = np.array(faces, np.int64)
     S = np.asarray(seeds, np.float64)
     nv = V.shape[0]
-    e = F0[:, [0, 1, 2, 1, 2, 0]].reshape(-1, 2)
-    ncomp, comp = connected_components(
-        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)), directed=False
-    )
-    k = min(_CANDIDATES, nv)
-    tree = cKDTree(V)
-    cand = tree.query(S, k=k)[1].reshape(len(S), k).astype(np.int64)
+    ncomp, comp, tree, cand = prepare(V, F0, S) if prepared is None else prepared
     lo = V.min(axis=0)
     ext = V.max(axis=0) - lo
     scale = float(np.linalg.norm(ext))
@@ -600,9 +622,7 @@ def contract(vertices, faces, seeds, *, rounds: int = 8) -> tuple[np.ndarray, np
     frozen = np.zeros(nv, bool)
     for rnd in range(rounds + 1):
         P, F = V.copy(), F0.copy()
-        root, valive, falive, flips = _run(
-            P, F, cand, S, comp.astype(np.int64), frozen, scale, lo, g, dims
-        )
+        root, valive, falive, flips = _run(P, F, cand, S, comp, frozen, scale, lo, g, dims)
         F = F[falive]
         root, P, F = _split_in(root, P, F, S, scale)
         if len(P) > nv:  # seeds split into faces: flip around them

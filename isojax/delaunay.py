@@ -341,9 +341,10 @@ def restricted_delaunay(
     manifold = repair and not sides.any()  # a closed surface
     exact = exact and manifold and not refine
     mc, ref = _reference(surf, inside, n) if exact else (None, None)
-    if exact and not _every_part_sampled(mc, pts):
+    prep = _prepare(mc, pts) if exact else None
+    if exact and not _every_part_sampled(prep, mc.faces):
         # the restricted Delaunay mesh lacks a component: contract without trying it
-        pts, faces, report = _contracted(pts, mc, ref, near_box)
+        pts, faces, report = _contracted(pts, mc, ref, near_box, prep)
     else:
         fc = _triangulate(pts, rho, uniform, cells, sign)
         if refine:
@@ -357,7 +358,7 @@ def restricted_delaunay(
         faces, xs = fc.faces, fc.crossings
         repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
         if exact:
-            pts, faces, more = _exact(pts, faces, mc, ref, near_box)
+            pts, faces, more = _exact(pts, faces, mc, ref, near_box, prep)
             report.update(more)
     if report is not None and report.get("method") == "contracted marching cubes":
         xs = pts[faces].mean(axis=1)
@@ -401,27 +402,27 @@ def _reference(surf, inside, n):
     return mc, ref
 
 
-def _every_part_sampled(mc, pts) -> bool:
-    """Every component of ``mc`` holds the nearest vertex of some sample. Where one does not
-    (a blob within ``r`` of another part, which no sample reached), the restricted Delaunay
-    mesh, whose vertices are the samples, cannot have the surface's topology. (A sample
-    nearest to another part's vertex only makes this say True: then the mesh is built and
-    compared, as before.)"""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+def _prepare(mc, pts):
+    """:func:`isojax._contract.prepare` of ``mc`` and the samples: its components and each
+    sample's nearest vertices (for :func:`_every_part_sampled` and the contraction)."""
+    from ._contract import prepare
 
-    v, f = np.asarray(mc.vertices), np.asarray(mc.faces)
-    e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    k, comp = connected_components(
-        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))), directed=False
-    )
-    hit = np.zeros(k, bool)
-    hit[comp[cKDTree(v).query(pts)[1]]] = True
-    return bool(hit[comp[np.unique(f)]].all())
+    return prepare(mc.vertices, mc.faces, pts)
 
 
-def _exact(pts, faces, mc, ref, near_box):
+def _every_part_sampled(prep, faces) -> bool:
+    """Every component of the marching-cubes mesh (``faces``; ``prep``: its
+    :func:`_prepare`) holds the nearest vertex of some sample.
+    Where one does not (a blob within ``r`` of another part, which no sample reached), the
+    restricted Delaunay mesh, whose vertices are the samples, cannot have the surface's
+    topology. (A sample nearest to another part's vertex only makes this say True: then the
+    mesh is built and compared, as before.)"""
+    hit = np.zeros(prep.ncomp, bool)
+    hit[prep.comp[prep.cand[:, 0]]] = True
+    return bool(hit[prep.comp[np.unique(np.asarray(faces))]].all())
+
+
+def _exact(pts, faces, mc, ref, near_box, prep):
     """(points, faces, report): the restricted Delaunay mesh if it has the topology of the
     surface's marching-cubes mesh ``mc`` (:func:`_reference`), else that mesh contracted
     onto the samples (module ``_contract``)."""
@@ -437,16 +438,17 @@ def _exact(pts, faces, mc, ref, near_box):
             method="restricted Delaunay", reference=ref, components=comps, inserted=0,
             embedded=True, certified=ref["unembedded_tunnels"] == 0,
         )  # fmt: skip
-    return _contracted(pts, mc, ref, near_box)
+    return _contracted(pts, mc, ref, near_box, prep)
 
 
-def _contracted(pts, mc, ref, near_box):
-    """(points, faces, report): ``mc`` contracted onto the samples ``pts``."""
+def _contracted(pts, mc, ref, near_box, prep):
+    """(points, faces, report): ``mc`` contracted onto the samples ``pts`` (``prep``: their
+    :func:`_prepare`)."""
     from ._contract import contract
     from .quality import _components
 
     n = pts.shape[0]
-    v, f, info = contract(mc.vertices, mc.faces, pts)
+    v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
     top = _topology(f, len(v), v, near_box)
     comps = _components(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), len(v), np.unique(f))
     certified = bool(
