@@ -47,7 +47,6 @@ from __future__ import annotations
 import heapq
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from ._embed import (
@@ -63,6 +62,7 @@ from ._embed import (
     _tri_cross,
     crossing_faces,
 )
+from ._jit import numba
 
 _FOLD = -0.99  # cos of the sharpest dihedral the contraction makes between two triangles
 _FLAT = np.cos(np.radians(30.0))  # flips only in quads flat to 30 degrees

@@ -11,8 +11,9 @@ collapse, and the certificate) and :mod:`isojax._mc33` (its bands).
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from ._jit import numba
 
 _OVERLAP = -1.0 + 1e-12  # cos of a fold that overlaps: the certificate's
 _EPS = 1e-9  # relative slack of the intersection tests (conservative: touching counts)

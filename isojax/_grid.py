@@ -32,10 +32,10 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from ._gapfill import Fragments
+from ._jit import numba
 from ._streams import FIB64
 
 _EDGE = 2.0  # grid cell edge / the class's largest radius

@@ -42,10 +42,10 @@ necessarily the surface's: refinement (:mod:`isojax._refine`) checks it like any
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from ._embed import _min_angle
+from ._jit import numba
 
 __all__ = ["manifold_faces"]
 

@@ -6,8 +6,9 @@ its lowest-ranked vertex ``a``. All arithmetic is float64.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from ._jit import numba
 
 
 @numba.njit(cache=True, nogil=True)

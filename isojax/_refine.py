@@ -89,12 +89,12 @@ violation, so a certified mesh (no violation of any kind) has none.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from ._jit import numba
 from ._rdt import _crossing, count_crossings
 
 KINDS = ("voronoi_edge", "edge", "orientation", "umbrella", "component", "topology")

@@ -8,8 +8,9 @@ not ``[c, c]``.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from ._jit import numba
 
 
 @numba.njit(cache=True, nogil=True)

@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from . import _frame, _mc33
 from ._embed import _grid_build
+from ._jit import numba
 from .surface import EmptySurfaceError, Isosurface
 
 __all__ = [

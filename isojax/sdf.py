@@ -37,9 +37,9 @@ from __future__ import annotations
 import math
 import os
 
-import numba
 import numpy as np
 
+from ._jit import numba
 from ._validate import ram_bytes
 from .quality import _check_mesh, _degenerate, _tri_sq
 from .volume import Volume

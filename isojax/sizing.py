@@ -11,12 +11,12 @@ from __future__ import annotations
 import itertools
 import math
 
-import numba
 import numpy as np
 
 from . import _frame
 from . import _kernels as K
 from ._gapfill import CORNERS
+from ._jit import numba
 from ._validate import check_lam, check_radius
 from .surface import Isosurface
 

@@ -35,12 +35,12 @@ from __future__ import annotations
 
 import warnings
 
-import numba
 import numpy as np
 from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ._jit import numba
 from ._rdt import roots01
 
 __all__ = ["surface_topology"]
