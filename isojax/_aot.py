@@ -20,14 +20,24 @@ file that cannot be read or loaded is compiled again, and a call the loaded
 executable refuses (a type it was not compiled for) goes
 to the jitted function. The folder is the user's own, like JAX's cache, which also
 loads serialised executables.
+
+Loading takes about 40 ms an executable (0.5 s of a short command). XLA deserialises
+without holding the GIL, so :func:`prefetch` (the command line) loads on a background
+thread the executables that the last process of the same command used, listed in
+``<cache>/aot/<command>.used``, while this one imports numba and reads its input. The
+kernels take them from there; one not prefetched is loaded as before.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
 import pickle
+import re
 import tempfile
+import threading
+from concurrent.futures import Future
 from pathlib import Path
 
 import jax
@@ -35,6 +45,9 @@ import numpy as np
 
 _STATIC = (int, float, bool, str, type(None))
 _MISS = object()
+_NAME = re.compile(r"[A-Za-z0-9_]+-[0-9a-f]{12}-[0-9a-f]{20}\.bin")
+_PREFETCHED: dict[str, Future] = {}  # file name -> its executable, loading or loaded
+_USED: list[str] = []  # the files this process's kernels loaded or wrote
 
 
 def _static_ok(v) -> bool:
@@ -126,8 +139,12 @@ class kernel:  # noqa: N801 (a decorator, named like one)
         if refused.exists():
             return None
         try:
-            payload, in_tree, out_tree = pickle.loads(path.read_bytes())
-            return se.deserialize_and_load(payload, in_tree, out_tree)
+            fut = _PREFETCHED.pop(path.name, None)
+            if fut is not None and fut.cancel():
+                fut = None  # the thread has not come to it: load it here
+            loaded = _read(path) if fut is None else fut.result()
+            _USED.append(path.name)
+            return loaded
         except Exception:  # noqa: BLE001 (none yet, or a stale or damaged file: compile)
             pass
         try:
@@ -144,9 +161,66 @@ class kernel:  # noqa: N801 (a decorator, named like one)
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data if ok else b"")
             os.replace(tmp, path if ok else refused)
+            if ok:
+                _USED.append(path.name)
         except Exception:  # noqa: BLE001 (not serialisable, or an unwritable disk: time only)
             pass
         return compiled
+
+
+def _read(path: Path):
+    from jax.experimental import serialize_executable as se
+
+    payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+    return se.deserialize_and_load(payload, in_tree, out_tree)
+
+
+def prefetch(command: str) -> None:
+    """Load, on a background thread, the executables the last process of ``command``
+    used (see the module's docstring), and record this one's at exit. Nothing where
+    the persistent cache is off or more than one device is used."""
+    folder = _folder()
+    if folder is None or jax.device_count() != 1 or not re.fullmatch(r"[a-z_]+", command):
+        return
+    record = folder / f"{command}.used"
+    try:
+        names = record.read_text().split()
+    except (OSError, UnicodeDecodeError):
+        names = []
+    current = f"-{_fingerprint()[:12]}-"
+    paths = [folder / n for n in dict.fromkeys(names) if _NAME.fullmatch(n) and current in n]
+    for p in paths:
+        _PREFETCHED[p.name] = Future()
+
+    def load():
+        for p in paths:
+            fut = _PREFETCHED.get(p.name)
+            if fut is None or not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(_read(p))
+            except Exception as e:  # noqa: BLE001 (gone or damaged: the kernel decides)
+                fut.set_exception(e)
+
+    thread = threading.Thread(target=load, name="isojax-prefetch", daemon=True)
+    thread.start()
+    atexit.register(_record, record, names, thread)
+
+
+def _record(record: Path, before: list, thread: threading.Thread) -> None:
+    for fut in list(_PREFETCHED.values()):
+        fut.cancel()  # not needed now (e.g. an early error exit)
+    thread.join(timeout=10.0)  # not torn down while XLA loads
+    used = list(dict.fromkeys(_USED))
+    if not used or used == before:
+        return
+    try:
+        fd, tmp = tempfile.mkstemp(dir=record.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            fh.write("\n".join(used) + "\n")
+        os.replace(tmp, record)
+    except OSError:
+        pass
 
 
 _PRUNED = set()

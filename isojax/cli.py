@@ -759,17 +759,16 @@ def _cmd_examples(args) -> int:
 # --------------------------------------------------------------------------- entry point
 
 
-def _enable_compilation_cache() -> None:
-    """Keep compiled kernels between runs (most of a short run is JIT compilation).
-
-    ``ISOJAX_CACHE_DIR`` sets the folder (default ``~/.cache/isojax/jax``); an
-    empty value turns the cache off.
-    """
+def _enable_compilation_cache(command: str) -> None:
+    """Keep compiled kernels between runs (most of a short run is JIT compilation), and
+    start loading those the last ``command`` used (``_aot.prefetch``). ``ISOJAX_CACHE_DIR``
+    sets the folder (default ``~/.cache/isojax/jax``); an empty value turns it off."""
+    from . import _aot
     from ._cache import DEFAULT_CACHE_DIR, enable_compilation_cache
 
     path = os.environ.get("ISOJAX_CACHE_DIR", str(DEFAULT_CACHE_DIR))
-    if path:
-        enable_compilation_cache(path)
+    if path and enable_compilation_cache(path) is not None:
+        _aot.prefetch(command)  # they load while this process imports
 
 
 def main(argv=None) -> int:
@@ -779,7 +778,7 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help, or a usage error already reported by argparse
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
-    _enable_compilation_cache()
+    _enable_compilation_cache(args.func.__name__.removeprefix("_cmd_"))
     import isojax
 
     isojax.keep_freed_memory()  # our own process: trade resident memory for speed

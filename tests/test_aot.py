@@ -124,3 +124,54 @@ def test_inside_a_trace_it_is_the_jitted_path(folder, monkeypatch):
     batched = jax.vmap(lambda x: k(x, 1.0, k=2)[1])(jnp.stack([x, x]))
     np.testing.assert_allclose(batched, [10.0, 10.0])
     assert not list(folder.glob("*"))
+
+
+_RECORD_READS = """
+import sys, threading
+import isojax._aot as A
+real, readers = A._read, []
+def read(path):
+    readers.append(threading.current_thread().name)
+    return real(path)
+A._read = read
+from isojax.cli import main
+rc = main(sys.argv[1:])
+print("READERS", ",".join(sorted(set(readers))))
+raise SystemExit(rc)
+"""
+
+
+def _cli_readers(tmp_path, cache, name):
+    out = tmp_path / f"{name}.npz"
+    env = dict(os.environ, ISOJAX_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu")
+    args = ["poisson-disk", "torus", "-r", "0.06", "-q", "-o", str(out)]
+    proc = subprocess.run(
+        [sys.executable, "-c", _RECORD_READS, *args],
+        env=env, capture_output=True, text=True, timeout=600, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    readers = proc.stdout.split("READERS")[-1].strip()
+    with np.load(out) as f:
+        return f["points"], set(filter(None, readers.split(",")))
+
+
+def test_the_command_prefetches_what_its_last_run_used(tmp_path):
+    cache = tmp_path / "cache"
+    first, _ = _cli_readers(tmp_path, cache, "first")  # compiles and writes
+    record = cache / "aot" / "poisson.used"
+    names = record.read_text().split()
+    assert len(names) >= 5 and all((cache / "aot" / n).is_file() for n in names)
+    second, readers = _cli_readers(tmp_path, cache, "second")
+    assert "isojax-prefetch" in readers  # loaded on the background thread
+    np.testing.assert_array_equal(second, first)
+    # a damaged file and names that are not the cache's own: ignored, compiled again
+    (cache / "aot" / names[0]).write_bytes(b"not an executable")
+    record.write_text("\n".join([*names, "../../outside.bin", "junk"]) + "\n")
+    third, _ = _cli_readers(tmp_path, cache, "third")
+    np.testing.assert_array_equal(third, first)
+    assert (cache / "aot" / names[0]).stat().st_size > 100  # written again
+    # control: without the record nothing is prefetched, and the main thread loads
+    record.unlink()
+    fourth, readers = _cli_readers(tmp_path, cache, "fourth")
+    assert readers == {"MainThread"}
+    np.testing.assert_array_equal(fourth, first)
