@@ -90,6 +90,12 @@ def _rehash(keys, head, nxt, pts, cls, n, o, inv):
 
 
 @numba.njit(cache=True, nogil=True)
+def _runs(f):
+    """Bounds of at most 64 runs of ``f`` items, one core's work each."""
+    return np.linspace(0, f, min(f, 64) + 1).astype(np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
 def _near(pts, rad, q, x, y, z, hx, hy, hz, rmin, factor, strict):
     """Whether sample ``q`` has ``sum((|q - x| + h)^2) < max(rmin, r_q)^2 factor``
     (``<=`` unless ``strict``)."""
@@ -216,8 +222,8 @@ def _covered_radii(org, size, frad, r, keys, head, nxt, pts, rad, o, inv, upper,
     next."""
     f = org.shape[0]
     out = np.zeros(f, np.bool_)
-    nchunk = min(f, 64)
-    bounds = np.linspace(0, f, nchunk + 1).astype(np.int64)
+    bounds = _runs(f)
+    nchunk = bounds.shape[0] - 1
     for t in numba.prange(nchunk):
         last = -1
         for i in range(bounds[t], bounds[t + 1]):
@@ -391,8 +397,8 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
     f = org.shape[0]
     nb = np.empty((f, _K), np.int64)
     keep = np.zeros(f, np.bool_)
-    nchunk = min(f, 64)
-    bounds = np.linspace(0, f, nchunk + 1).astype(np.int64)
+    bounds = _runs(f)
+    nchunk = bounds.shape[0] - 1
     for t in numba.prange(nchunk):
         last = -1
         for i in range(bounds[t], bounds[t + 1]):
@@ -428,8 +434,8 @@ def _split(vals, frad, org, size, nb, keys, head, nxt, pts, rad, o, inv, upper, 
     out_r = np.empty((8 * f if adaptive else 0, 8))
     out_o = np.empty((8 * f, 3))
     out_s = np.empty((8 * f, 3))
-    nchunk = min(f, 64)
-    bounds = np.linspace(0, f, nchunk + 1).astype(np.int64)
+    bounds = _runs(f)
+    nchunk = bounds.shape[0] - 1
     got = np.zeros(nchunk, np.int64)
     for t in numba.prange(nchunk):
         got[t] = _split_range(

@@ -65,6 +65,7 @@ from scipy.spatial import cKDTree
 from . import _frame, _manifold, _repair
 from . import _kernels as K
 from . import _refine as _R
+from ._contract import contract, prepare
 from ._kdpack import flatten
 from ._rdt import facets as _facets
 from ._validate import check_inside, check_surface, ram_bytes
@@ -341,7 +342,7 @@ def restricted_delaunay(
     manifold = repair and not sides.any()  # a closed surface
     exact = exact and manifold and not refine
     mc, ref = _reference(surf, inside, n) if exact else (None, None)
-    prep = _prepare(mc, pts) if exact else None
+    prep = prepare(mc.vertices, mc.faces, pts) if exact else None
     if exact and not _every_part_sampled(prep, mc.faces):
         # the restricted Delaunay mesh lacks a component: contract without trying it
         pts, faces, report = _contracted(pts, mc, ref, near_box, prep)
@@ -402,17 +403,9 @@ def _reference(surf, inside, n):
     return mc, ref
 
 
-def _prepare(mc, pts):
-    """:func:`isojax._contract.prepare` of ``mc`` and the samples: its components and each
-    sample's nearest vertices (for :func:`_every_part_sampled` and the contraction)."""
-    from ._contract import prepare
-
-    return prepare(mc.vertices, mc.faces, pts)
-
-
 def _every_part_sampled(prep, faces) -> bool:
     """Every component of the marching-cubes mesh (``faces``; ``prep``: its
-    :func:`_prepare`) holds the nearest vertex of some sample.
+    :func:`isojax._contract.prepare` with the samples) holds the nearest vertex of some sample.
     Where one does not (a blob within ``r`` of another part, which no sample reached), the
     restricted Delaunay mesh, whose vertices are the samples, cannot have the surface's
     topology. (A sample nearest to another part's vertex only makes this say True: then the
@@ -442,9 +435,8 @@ def _exact(pts, faces, mc, ref, near_box, prep):
 
 
 def _contracted(pts, mc, ref, near_box, prep):
-    """(points, faces, report): ``mc`` contracted onto the samples ``pts`` (``prep``: their
-    :func:`_prepare`)."""
-    from ._contract import contract
+    """(points, faces, report): ``mc`` contracted onto the samples ``pts`` (``prep``:
+    :func:`isojax._contract.prepare` of both)."""
     from .quality import _components
 
     n = pts.shape[0]

@@ -198,7 +198,8 @@ def test_an_unsampled_blob_skips_the_restricted_delaunay_mesh(monkeypatch):
     for k in range(20):
         pd, _ = isojax.poisson_disk(jax.random.key(k), surf, radius=0.15)
         on_blob = (np.asarray(pd.points)[:, 0] > 22.5).any()
-        every = D._every_part_sampled(D._prepare(mc, np.asarray(pd.points)), mc.faces)
+        prep = D.prepare(mc.vertices, mc.faces, np.asarray(pd.points))
+        every = D._every_part_sampled(prep, mc.faces)
         assert every or not on_blob  # a blob with a sample is never read as unsampled
         if on_blob and sampled is None:
             sampled = pd
