@@ -51,6 +51,7 @@ import numpy as np
 
 from ._embed import (
     _EPS,
+    _OVERLAP,
     _apart,
     _box,
     _crosses,
@@ -674,14 +675,17 @@ def _split_in(root, P, F, S, scale):
     added = []
     for i, s in enumerate(todo):
         v = len(P) - len(todo) + i
-        for f in np.atleast_1d(tree.query(S[s], k=min(128, len(F)))[1]):
+        faces = np.atleast_1d(tree.query(S[s], k=min(128, len(F)))[1])
+        # a fold as sharp as marching cubes' own fins (slabs thinner than a voxel) only where
+        # no face takes the seed without: the certificate's limit, an overlap
+        for fold, f in [(fold, f) for fold in (_FOLD, _OVERLAP) for f in faces]:
             x, y, z = F[f]
             new = np.array([[x, y, v], [y, z, v], [z, x, v]], np.int64)
             tri = P[F[f]]
             reach = float(np.linalg.norm(tri - S[s], axis=1).max()) + 2 * size
             near = np.array([h for h in tree.query_ball_point(S[s], reach) if h != f], np.int64)
             near = np.concatenate([near, np.asarray(added, np.int64)])
-            if _new_cross(P, new, F[near], scale * 1e-7):
+            if _new_cross(P, new, F[near], scale * 1e-7, fold):
                 continue
             F[f] = new[0]
             F = np.concatenate([F, new[1:]])
@@ -692,15 +696,16 @@ def _split_in(root, P, F, S, scale):
 
 
 @numba.njit(cache=True)
-def _new_cross(P, new, others, tol):
-    """One of the triangles ``new`` crosses another of them or one of ``others``."""
+def _new_cross(P, new, others, tol, fold):
+    """One of the triangles ``new`` crosses another of them or one of ``others`` (or folds
+    onto it sharper than ``fold``, a cosine)."""
     for i in range(new.shape[0]):
         for j in range(i):
-            if _tri_cross(P, new[i], new[j], tol, _FOLD):
+            if _tri_cross(P, new[i], new[j], tol, fold):
                 return True
         for h in range(others.shape[0]):
             if not _apart(_box(P, new[i], tol), _box(P, others[h], 0.0)) and _tri_cross(
-                P, new[i], others[h], tol, _FOLD
+                P, new[i], others[h], tol, fold
             ):
                 return True
     return False

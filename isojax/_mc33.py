@@ -99,7 +99,8 @@ def _by_cube(cubes, verts, faces, shape):
 
 
 def _caps(corners, cubes, verts, faces, shape):
-    """Per false case-4 tunnel: (its six faces' rows, the two caps that replace them)."""
+    """Per false case-4 tunnel: (the cube, its six faces' rows, the two caps that replace
+    them)."""
     false = ~tunnel(corners)
     cubes, corners = cubes[false], corners[false]
     order, lo, hi = _by_cube(cubes, verts, faces, shape)
@@ -126,7 +127,7 @@ def _caps(corners, cubes, verts, faces, shape):
             if np.sign(n @ _gradient(f, p.mean(axis=0) - cubes[q])) != ref:
                 group = group[::-1]
             caps.append(tuple(group))
-        out.append((band, caps))
+        out.append((cubes[q], band, caps))
     return out
 
 
@@ -189,15 +190,15 @@ def _band(a, b, pos, j0):
 
 def _tubes(corners, cubes, verts, faces, shape):
     """Per cube with an ambiguous face that holds one tunnel (one piece, Euler characteristic
-    0) where skimage made two disks: (their faces' rows, the band that joins them); and the
-    number of such cubes where no band is embedded (left as two disks)."""
+    0) where skimage made two disks: (the cube, their faces' rows, the band that joins them);
+    and the cubes where no band is embedded (left as two disks)."""
     disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
     pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
     one = (pieces == 1) & (disks == 0)
     cubes = cubes[one]
     order, lo, hi = _by_cube(cubes, verts, faces, shape)
     out = []
-    unembedded = 0
+    unembedded = []
     for q in range(cubes.shape[0]):
         rows = order[lo[q] : hi[q]]
         tris = faces[rows]
@@ -215,9 +216,9 @@ def _tubes(corners, cubes, verts, faces, shape):
             continue
         band = _embedded_band(loops[0], loops[1], verts, cubes[q])
         if band is None:
-            unembedded += 1
+            unembedded.append(cubes[q])
         else:
-            out.append((rows, band))
+            out.append((cubes[q], rows, band))
     return out, unembedded
 
 
@@ -241,6 +242,44 @@ def _embedded_band(a, b, verts, cube):
     return best
 
 
+def _mismatched(corners, cubes, verts, faces, shape):
+    """(k, 3): the cubes whose triangles are not the interpolant's pieces, as many and of the
+    same Euler characteristic as the slice sweep finds (:func:`isojax.topology._cubes`)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if cubes.shape[0] == 0:
+        return np.zeros((0, 3), np.int64)
+    disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
+    pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
+    key = np.ravel_multi_index(tuple(cubes.T), tuple(shape))
+    cen = np.floor(verts[faces].mean(axis=1)).astype(np.int64)
+    fkey = np.ravel_multi_index(tuple(np.clip(cen, 0, shape - 1).T), tuple(shape))
+    order = np.argsort(key)
+    at = np.searchsorted(key[order], fkey)
+    at = np.minimum(at, len(key) - 1)
+    mine = key[order][at] == fkey
+    cube = order[at[mine]]  # per face of a checked cube: its row
+    f = faces[mine]
+    m = len(key)
+    nv = verts.shape[0]
+    n_f = np.bincount(cube, minlength=m)
+    node = np.unique(cube[:, None] * nv + f, return_inverse=True)
+    nodes, inv = node[0], node[1].reshape(-1, 3)
+    n_v = np.bincount(nodes // nv, minlength=m)
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 3, 2), axis=2)
+    ekey = np.unique((np.repeat(cube, 3) * nv + e[..., 0].ravel()) * nv + e[..., 1].ravel())
+    n_e = np.bincount(ekey // (nv * nv), minlength=m)
+    k = len(nodes)
+    g = coo_matrix((np.ones(2 * len(f)), (inv[:, [0, 1]].ravel(), inv[:, [1, 2]].ravel())), (k, k))
+    _, label = connected_components(g, directed=False)
+    n_p = np.bincount(np.unique(nodes // nv * k + label) // k, minlength=m)
+    f4 = corners[:, FACES]
+    tie = (ambiguous_faces(corners) & (f4[..., 0] * f4[..., 3] == f4[..., 1] * f4[..., 2])).any(1)
+    bad = ((n_p != pieces) | (n_v - n_e + n_f != disks)) & ~tie  # a tie has no topology
+    return cubes[bad]
+
+
 def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarray):
     """Faces of a skimage mesh with its interiors made those of the trilinear interpolant.
 
@@ -248,45 +287,308 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     tunnel and skimage made two disks, they are joined by a band. ``vals``: node values
     relative to the level (the array skimage meshed); ``cubes``: (m, 3) the lower corners of
     the cubes it meshed; ``verts``, ``faces``: its output (array index units). Returns
-    ``(faces, fixed, unembedded)``: ``fixed`` the number of cubes changed, ``unembedded``
-    the missed tunnels left as skimage made them because every band would cross itself.
+    ``(faces, fixed, wrong)``: ``fixed`` the number of cubes changed, ``wrong`` (k, 3) the
+    cubes left as skimage made them though it decided them wrongly (every band would cross
+    itself, or a change would give an edge more than two triangles): for
+    :func:`refine_cubes`.
     """
     corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
     shape = np.array(vals.shape, np.int64)
     four = opposite_pair(corners)
     ambiguous = ambiguous_faces(corners).any(axis=1)
-    cubes_fixed = []  # (rows dropped, faces added) per cube
+    cubes_fixed = []  # (cube, rows dropped, faces added)
+    wrong = []
     if four.any():
         cubes_fixed += _caps(corners[four], cubes[four], verts, faces, shape)
     pick = ambiguous & ~four
-    unembedded = 0
     if pick.any():
-        tubes, unembedded = _tubes(corners[pick], cubes[pick], verts, faces, shape)
+        tubes, wrong = _tubes(corners[pick], cubes[pick], verts, faces, shape)
         cubes_fixed += tubes
+
+    def result(out, fixed):
+        bad = _mismatched(corners[four | ambiguous], cubes[four | ambiguous], verts, out, shape)
+        w = np.array(wrong, np.int64).reshape(-1, 3)
+        return out, len(fixed), np.unique(np.concatenate([w, bad]), axis=0)
+
     keep = np.ones(faces.shape[0], bool)
     while cubes_fixed:
         keep[:] = True
-        for rows, _ in cubes_fixed:
+        for _, rows, _ in cubes_fixed:
             keep[rows] = False
-        new = np.array([t for _, tris in cubes_fixed for t in tris], faces.dtype).reshape(-1, 3)
+        new = np.array([t for *_, tris in cubes_fixed for t in tris], faces.dtype).reshape(-1, 3)
         out = np.concatenate([faces[keep], new])
         e = np.sort(out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         key = e[:, 0] * (verts.shape[0] + 1) + e[:, 1]
         uniq, count = np.unique(key, return_counts=True)
         bad = set(uniq[count > 2].tolist())
         if not bad:
-            return out, len(cubes_fixed), unembedded
+            return result(out, cubes_fixed)
         # leave as skimage made them the cubes whose new faces make such an edge
-        kept = [
-            (rows, tris)
-            for rows, tris in cubes_fixed
-            if not any(
+        kept = []
+        for item in cubes_fixed:
+            if any(
                 min(u, v) * (verts.shape[0] + 1) + max(u, v) in bad
-                for t in tris
+                for t in item[2]
                 for u, v in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
-            )
-        ]
+            ):
+                wrong.append(item[0])
+            else:
+                kept.append(item)
         if len(kept) == len(cubes_fixed):  # the edges were skimage's own: none of ours
-            return out, len(cubes_fixed), unembedded
+            return result(out, cubes_fixed)
         cubes_fixed = kept
-    return faces, 0, unembedded
+    return result(faces, [])
+
+
+# --------------------------------------------------------------------------- local refinement
+
+
+def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8), grow=4):
+    """The mesh with the cubes ``cubes`` meshed again, ``k`` times finer, and stitched in.
+
+    For the cubes :func:`fix` leaves wrong (docs/design.md §7). A sub-box of a trilinear cube
+    is a trilinear cube, so ``submesh(corners, k)`` (marching cubes of one cube refined ``k``
+    times per edge, :func:`fix` applied; None where it leaves a cube wrong) meshes the same
+    interpolant, and its vertices on the cube's edges are the mesh's own there (the
+    interpolant is linear along an edge: one crossing). Its vertices inside the cube's faces
+    are new: each triangle of a neighbouring cube on a segment the old mesh had there becomes
+    a fan over the new path (same winding). Face-adjacent cubes are replaced together (their
+    sub-meshes share the vertices on the common face). A group is replaced only if every new
+    path joins its segment's ends, no edge gets a third triangle or a repeated direction, and
+    no new triangle crosses another near it (:func:`isojax._embed.crossing_faces`); otherwise
+    the next ``k`` is tried. Where a path ends elsewhere, the old mesh decided the face
+    between the group and a neighbour differently: the neighbour joins the group (``grow``
+    times at most). A group that no ``k`` replaces is left as it was.
+
+    ``P`` (n, 3): vertex positions in units of the cubes; ``F`` (m, 3) faces; ``cubes``
+    (u, 3) integer lower corners; ``corners_of(cube)``: its (8,) node values;
+    ``edge_vertex(node, axis)``: the mesh's vertex on the edge from ``node`` along ``axis``
+    (-1 if none). Returns ``(P, F, left)``, ``left`` the cubes not replaced.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from ._embed import crossing_faces
+
+    cubes = np.unique(np.asarray(cubes, np.int64).reshape(-1, 3), axis=0)
+    if cubes.shape[0] == 0:
+        return P, F, 0
+    P = np.asarray(P, np.float64)
+    cell = np.floor(P[F].mean(axis=1)).astype(np.int64)  # the cube of each face
+    lo = np.minimum(cell.min(axis=0), cubes.min(axis=0)) - grow - 4
+    dims = np.maximum(cell.max(axis=0), cubes.max(axis=0)) - lo + grow + 5
+
+    def key(x):
+        return np.ravel_multi_index(tuple((np.asarray(x) - lo).T), tuple(dims))
+
+    fkey = key(cell)
+    order = np.argsort(fkey, kind="stable")
+    fkey = fkey[order]
+    box = [tuple(d) for d in np.array(np.meshgrid(*[range(-2, 3)] * 3)).reshape(3, -1).T.tolist()]
+    local, alive, rows = [], [], []  # the faces a replacement may touch, loaded cube by cube
+    owner, e2f, closed = {}, {}, set()  # cube -> faces; directed edge -> face; edges the mesh had
+
+    def add(t, c):
+        owner.setdefault(c, []).append(len(local))
+        for e in _dir_edges(t):
+            e2f[e] = len(local)
+        local.append(t)
+        alive.append(True)
+
+    def load(group):  # the faces of the cubes within 2 of the group: all a fan or a test meets
+        for q in group:
+            for d in box:
+                c = (q[0] + d[0], q[1] + d[1], q[2] + d[2])
+                if c in owner:
+                    continue
+                owner[c] = []
+                kc = key(c)
+                for r in order[np.searchsorted(fkey, kc) : np.searchsorted(fkey, kc, "right")]:
+                    t = tuple(int(v) for v in F[r])
+                    add(t, c)
+                    closed.update(_dir_edges(t))
+                    rows.append(r)
+
+    state = dict(pts=[P], n=P.shape[0], shared={})
+    # groups: face-adjacent cubes
+    ck = key(cubes)
+    six = np.vstack([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)])
+    nb = key((cubes[:, None, :] + six[None]).reshape(-1, 3))
+    pos = np.searchsorted(ck, nb)
+    hit = (pos < len(ck)) & (ck[np.minimum(pos, len(ck) - 1)] == nb)
+    src = np.repeat(np.arange(len(ck)), 6)[hit]
+    n_g, label = connected_components(
+        coo_matrix((np.ones(hit.sum()), (src, pos[hit])), (len(ck), len(ck))), directed=False
+    )
+    done = set()
+    left = 0
+    for g in range(n_g):
+        group = wrong = [tuple(int(v) for v in q) for q in cubes[label == g]]
+        for _ in range(grow + 1):
+            load(group)
+            blockers = set()
+            for k in ks:
+                subs = [submesh(corners_of(np.array(q)), k) for q in group]
+                if any(s is None for s in subs):
+                    continue
+                own = [i for q in group for i in owner[q] if alive[i]]
+                plan, blocked = _stitch(group, k, subs, own, local, e2f, closed, state, edge_vertex)
+                blockers |= blocked
+                if plan is None:
+                    continue
+                new_v, new_keys, tris, fans = plan
+                gone = set(own) | set(fans)
+                around = {(q[0] + x, q[1] + y, q[2] + z) for q in group for x, y, z in box}
+                trial = [local[i] for c in around for i in owner[c] if alive[i] and i not in gone]
+                added = tris + [t for fan in fans.values() for t in fan]
+                faces_now = np.array(trial + added, np.int64)
+                edges = [e for t in faces_now.tolist() for e in _dir_edges(t)]
+                if len(set(edges)) != len(edges):
+                    continue  # a repeated direction: an edge of three faces, or a turned one
+                used = np.unique(faces_now)
+                extra = np.concatenate(state["pts"][1:] + [new_v, np.zeros((1, 3))])
+                n0 = P.shape[0]
+                at = np.where(
+                    (used < n0)[:, None],
+                    P[np.minimum(used, n0 - 1)],
+                    extra[np.maximum(used - n0, 0)],
+                )
+                if crossing_faces(at, np.searchsorted(used, faces_now))[len(trial) :].any():
+                    continue
+                for i in gone:
+                    alive[i] = False
+                    for e in _dir_edges(local[i]):
+                        if e2f.get(e) == i:
+                            del e2f[e]
+                state["pts"].append(new_v)
+                state["n"] += len(new_v)
+                state["shared"].update(new_keys)
+                for t in added:
+                    add(t, _cube_of(state, t))
+                done.update(group)
+                group = []
+                break
+            grown = {q for q in blockers if q not in done and q not in group}
+            if not group or not grown:
+                break
+            group = group + sorted(grown)
+        left += sum(q not in done for q in wrong)
+    keep = np.ones(F.shape[0], bool)
+    keep[rows] = False
+    tail = np.array([t for t, a in zip(local, alive, strict=True) if a], np.int64).reshape(-1, 3)
+    return np.concatenate(state["pts"]), np.concatenate([F[keep], tail]), left
+
+
+def _dir_edges(t):
+    return ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+
+
+def _stitch(group, k, subs, own, local, e2f, closed, state, edge_vertex):
+    """The plan to put the sub-meshes ``subs`` (vertices in ``[0, k]^3``, faces; one per cube
+    of ``group``) in place of the faces ``own``: ``(plan, blockers)``, the plan (new vertex
+    positions, their keys, the new faces, {neighbour face: its fan}) or None, and the cubes
+    of the neighbour faces whose segment no new path joins."""
+    new_v, new_keys, tris = [], {}, []
+    corner_ids = set()  # the mesh's vertices on the cubes' edges: where a path ends
+    for q, (g, f) in zip(group, subs, strict=True):
+        q = np.array(q, np.int64)
+        on = (g == 0) | (g == k)
+        frac = g != np.floor(g)
+        ids = np.empty(len(g), np.int64)
+        for j in range(len(g)):
+            if on[j].sum() == 2 and frac[j].sum() == 1:  # on one of the cube's edges
+                v = edge_vertex(q + (g[j] == k).astype(np.int64), int(np.argmax(frac[j])))
+                if v < 0:
+                    return None, set()
+                ids[j] = v
+                corner_ids.add(v)
+                continue
+            kk = None
+            if on[j].sum() == 1 and frac[j].sum() == 1:  # inside a face: shared with a cube
+                node = tuple((q * k + np.floor(g[j])).astype(np.int64).tolist())
+                kk = (k, node, int(np.argmax(frac[j])))  # refined beside it, now or before
+                known = state["shared"].get(kk, new_keys.get(kk))
+                if known is not None:
+                    ids[j] = known
+                    continue
+            ids[j] = state["n"] + len(new_v)
+            if kk is not None:
+                new_keys[kk] = ids[j]
+            new_v.append(q + g[j] / k)
+        tris += [tuple(int(v) for v in ids[t]) for t in f]
+    sub_edges = {e for t in tris for e in _dir_edges(t)}
+    nxt = {}
+    for u, v in sub_edges:
+        if (v, u) not in sub_edges:
+            if u in nxt:
+                return None, set()
+            nxt[u] = v
+    own_edges = {e for i in own for e in _dir_edges(local[i])}
+    fans, blockers = {}, set()
+    walked = 0
+    for a, b in (e for e in own_edges if e[::-1] not in own_edges):
+        path = [a]
+        while path[-1] in nxt and (len(path) == 1 or path[-1] not in corner_ids):
+            path.append(nxt[path[-1]])
+            if len(path) > len(nxt) + 1:
+                return None, blockers
+        nb = e2f.get((b, a))
+        if path[-1] != b:  # the face was decided otherwise: the cube across it joins
+            m = 0.5 * (_position(state, a) + _position(state, b))
+            axis = int(np.argmin(np.abs(m - np.rint(m))))
+            c = np.floor(m).astype(np.int64)
+            c[axis] = int(np.rint(m[axis]))
+            for side in (c, c - np.eye(3, dtype=np.int64)[axis]):
+                if tuple(side.tolist()) not in group:
+                    blockers.add(tuple(side.tolist()))
+            fans = None
+            continue
+        walked += len(path) - 1
+        if len(path) == 2 or fans is None:
+            continue
+        if nb is None:
+            # a group refined before: its path must be this one reversed; an open edge of
+            # the mesh stays open
+            back = all((path[i + 1], path[i]) in e2f for i in range(len(path) - 1))
+            if not back and (b, a) in closed:
+                return None, blockers
+            continue
+        fans.setdefault(nb, {})[(b, a)] = path[::-1]
+    if fans is None or walked != len(nxt):
+        return None, blockers  # a path ends elsewhere, or a boundary the old mesh did not have
+    pos = np.array(new_v, np.float64).reshape(-1, 3)
+    return (
+        pos,
+        new_keys,
+        tris,
+        {nb: _fan(local[nb], paths) for nb, paths in fans.items()},
+    ), blockers
+
+
+def _fan(t, paths):
+    """Triangle ``t`` with some of its edges replaced by ``paths`` ({(u, v): [u, ..., v]}), as
+    a fan (same winding) from a vertex on no replaced edge, else from its first."""
+    ring = []
+    for u, v in _dir_edges(t):
+        ring += paths.get((u, v), [u, v])[:-1]
+    # the apex: a vertex of t whose edges are both kept, else the first of t
+    starts = {u for u, _ in paths} | {v for _, v in paths}
+    apex = next((x for x in t if x not in starts), t[0])
+    i = ring.index(apex)
+    ring = ring[i:] + ring[:i]
+    return [(apex, ring[j], ring[j + 1]) for j in range(1, len(ring) - 1)]
+
+
+def _position(state, v):
+    """The position of vertex ``v`` (of the mesh, or new)."""
+    for part in state["pts"]:
+        if v < len(part):
+            return part[v]
+        v -= len(part)
+    raise IndexError(v)
+
+
+def _cube_of(state, t):
+    """The cube that holds the centroid of face ``t``."""
+    p = sum(_position(state, v) for v in t) / 3
+    return tuple(np.floor(p).astype(np.int64).tolist())

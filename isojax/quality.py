@@ -186,15 +186,16 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     keys, positions, faces = [], [], []
     n_vert = 0
     n_interior = 0
-    unembedded = 0
+    wrong = []  # fine cubes _mc33 leaves wrong
     for s, e in zip(starts, ends, strict=True):
         rows = order[s:e]
         vals = _brick_values(corners[rows], weights, c, tol)
         out = _mesh_brick(ijk[rows], vals, r, c, direction)
         if out is None:
             continue
-        g, f, lo_fine, arr, u = out
-        unembedded += u
+        g, f, lo_fine, arr, w = out
+        if len(w):
+            wrong.append(w + lo_fine)
         k, p, n_interior = _weld_keys(g, lo_fine, arr, c, n_fine, n_interior)
         keys.append(k)
         positions.append(p)
@@ -210,9 +211,36 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     keep = (
         (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     )
-    vertices = o + positions[first] * hf
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces[keep], process=False, validate=False)
-    mesh.metadata["unembedded_tunnels"] = unembedded  # left as two disks: isojax._mc33
+    positions, faces = positions[first], faces[keep]
+    left = 0
+    if wrong:  # meshed again, finer, and stitched in (isojax._mc33.refine_cubes)
+
+        def edge_vertex(node, axis):
+            key = int(np.ravel_multi_index(tuple(node), tuple(n_fine))) * 4 + axis
+            i = int(np.searchsorted(uniq, key))
+            return i if i < uniq.size and uniq[i] == key else -1
+
+        cell_key = np.ravel_multi_index(tuple(ijk.T), tuple(ijk.max(axis=0) + 1))  # sorted
+        corner_at = np.array([(n & 1, (n >> 1) & 1, n >> 2) for n in range(8)])
+
+        def corners_of(q):  # the fine cube's node values, bit for bit as its brick had them
+            row = np.searchsorted(
+                cell_key, np.ravel_multi_index(tuple(q // r), tuple(ijk.max(axis=0) + 1))
+            )
+            vals = _brick_values(corners[row][None], weights, c, tol)[0]
+            return vals[tuple((q % r + corner_at).T)]
+
+        positions, faces, left = _mc33.refine_cubes(
+            positions,
+            faces,
+            np.concatenate(wrong),
+            corners_of,
+            lambda f8, k: _submesh(f8, k, c, tol, direction),
+            edge_vertex,
+        )
+    vertices = o + positions * hf
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
+    mesh.metadata["unembedded_tunnels"] = left  # left as two disks: isojax._mc33
     return _frame.mesh_to_world(_frame.of(surf), mesh)  # scanner coordinates, faces outward
 
 
@@ -272,8 +300,19 @@ def _mesh_brick(ijk, vals, r, c, direction):
         return None
     verts, faces = verts.astype(np.float64), faces.astype(np.int64)
     # the cube interiors skimage decides wrongly, made the interpolant's (isojax._mc33)
-    faces, _, unembedded = _mc33.fix(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
-    return verts, faces, lo * r, arr, unembedded
+    faces, _, wrong = _mc33.fix(arr - c, np.argwhere(mask[1:, 1:, 1:]), verts, faces)
+    return verts, faces, lo * r, arr, wrong
+
+
+def _submesh(corners, k, c, tol, direction):
+    """Marching cubes of one fine cube (``corners``: its 8 node values, ``_corner_weights``
+    order) refined ``k`` times per edge: (vertices in ``[0, k]^3``, faces), or None where
+    :mod:`isojax._mc33` leaves one of its cubes wrong (for ``_mc33.refine_cubes``)."""
+    vals = _brick_values(corners[None], _corner_weights(k), c, tol)
+    out = _mesh_brick(np.zeros((1, 3), np.int64), vals, k, c, direction)
+    if out is None or len(out[4]):
+        return None
+    return out[0], out[1]
 
 
 def _weld_keys(g, lo_fine, arr, c, n_fine, n_interior):

@@ -98,10 +98,10 @@ def test_missed_tunnels_become_one_band():
         if len(m.split(only_watertight=False)) != 2:
             continue  # skimage made the tunnel itself
         found += 1
-        f2, n, unembedded = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
-        assert n + unembedded == 1
-        if unembedded:  # every band from every start crosses itself: left as skimage made it
-            assert np.array_equal(f2, f)
+        f2, n, wrong = _mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)
+        assert n + len(wrong) == 1
+        if len(wrong):  # every band from every start crosses itself: left as skimage made it
+            assert np.array_equal(f2, f) and np.array_equal(wrong, [[0, 0, 0]])
             left += 1
             continue
         band = trimesh.Trimesh(v, f2, process=False)
@@ -117,6 +117,44 @@ def test_missed_tunnels_become_one_band():
         assert boundary(f2.tolist()) == boundary(f.tolist())
         assert not crossing_faces(v, f2).any()  # embedded
     assert found - left >= 3
+
+
+def test_cubes_no_band_fixes_are_meshed_again_finer():
+    """The cubes of the test above where every band crosses itself: isojax.marching_cubes meshes
+    each again 4 or 8 times finer (a sub-box of a trilinear cube is one), and the result is
+    the interpolant's: one annulus (Euler characteristic 0), consistently wound and embedded,
+    with the cube's edge crossings as its only vertices on the cube's edges. Control: without
+    the refinement (``_mc33.refine_cubes`` a no-op) each is two disks."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4000, 8))
+    disks, roots = _cubes(a, EDGES, FACES)
+    pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
+    tested = 0
+    for c in a[(pieces == 1) & (disks == 0) & ~_mc33.opposite_pair(a)]:
+        vals = c.reshape(2, 2, 2)
+        v, f, _, _ = skimage_mc(vals, 0.0)
+        if len(trimesh.Trimesh(v, f, process=False).split(only_watertight=False)) != 2:
+            continue
+        if len(_mc33.fix(vals, np.zeros((1, 3), np.int64), v.astype(np.float64), f)[2]) == 0:
+            continue  # a band fixed it
+        tested += 1
+        surf = isojax.isosurface(isojax.Volume(vals), 0.0)
+        mc = isojax.marching_cubes(surf, refine=1)
+        assert mc.metadata["unembedded_tunnels"] == 0
+        assert topology(np.asarray(mc.faces), len(mc.vertices)) == (1, 0)
+        assert mc.is_winding_consistent
+        assert not crossing_faces(mc.vertices, mc.faces).any()
+        lo, size = np.asarray(surf.origin).min(axis=0), np.asarray(surf.size).reshape(-1, 3)[0]
+        g = (np.asarray(mc.vertices) - lo) / size
+        on_edge = (np.isclose(g, 0) | np.isclose(g, 1)).sum(axis=1) == 2
+        crossed = sum(np.sign(c[i]) != np.sign(c[j]) for i, j in EDGES)
+        assert on_edge.sum() == crossed
+        with pytest.MonkeyPatch.context() as m:
+            m.setattr(_mc33, "refine_cubes", lambda P, F, *a, **k: (P, F, len(a[0])))
+            old = isojax.marching_cubes(surf, refine=1)
+        assert topology(np.asarray(old.faces), len(old.vertices)) == (2, 2)
+        assert old.metadata["unembedded_tunnels"] == 1
+    assert tested >= 15
 
 
 def test_cube_components_equal_brute_force():
@@ -251,11 +289,11 @@ def test_headsq_topology_where_skimage_is_wrong():
 @pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "bunny_ct_half.nrrd")), reason="no data")
 def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     """The CT bunny at 1000.5, closed: skimage misses 9 tunnels at ambiguous faces and makes 78
-    false ones in case 4; isojax's marching cubes, with both fixed, is watertight, consistently
-    wound and embedded, of the exact components, and of the exact Euler characteristic but
-    for the missed tunnels whose every band crosses itself (each left as two disks: +2).
-    Negative control: the band of the earlier rule (from the vertex of b nearest a[0]) makes
-    faces that cross."""
+    false ones in case 4; isojax's marching cubes, with both fixed (bands, caps, and the cubes
+    no band fixes meshed again finer), is watertight, consistently wound and embedded, of the
+    exact components and Euler characteristic. Negative controls: without the finer cubes,
+    the missed tunnels whose every band crosses itself stay two disks (+2 each); the band of
+    the earlier rule (from the vertex of b nearest a[0]) makes faces that cross."""
     import nrrd
 
     v, _ = nrrd.read(os.path.join(DATA, "bunny_ct_half.nrrd"))
@@ -269,8 +307,13 @@ def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     mc = isojax.marching_cubes(surf, refine=1, inside="above")
     assert mc.is_watertight and mc.is_winding_consistent
     assert not crossing_faces(mc.vertices, mc.faces).any()
-    k = mc.metadata["unembedded_tunnels"]
-    comps, chi = topology(np.asarray(mc.faces), len(mc.vertices))
+    assert mc.metadata["unembedded_tunnels"] == 0
+    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
+    with monkeypatch.context() as m:
+        m.setattr(_mc33, "refine_cubes", lambda P, F, *a, **k: (P, F, len(a[0])))
+        coarse = isojax.marching_cubes(surf, refine=1, inside="above")
+    k = coarse.metadata["unembedded_tunnels"]
+    comps, chi = topology(np.asarray(coarse.faces), len(coarse.vertices))
     assert 0 < k < 9 and comps == exact[0] and chi == exact[1] + 2 * k
 
     def nearest_start(a, b, verts, cube):
@@ -283,3 +326,34 @@ def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
         m.setattr(_mc33, "_embedded_band", nearest_start)
         old = isojax.marching_cubes(surf, refine=1, inside="above")
     assert crossing_faces(old.vertices, old.faces).any()
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "vhf_pelvis.nrrd")), reason="no data")
+def test_pelvis_marching_cubes_has_the_exact_topology(monkeypatch):
+    """The pelvis at 200.3 (no face saddle on the level), closed: isojax's marching cubes is of
+    the exact components and Euler characteristic, watertight, consistently wound and embedded.
+    Dozens of its cubes need meshing again finer, some with a neighbour whose shared face
+    skimage decided otherwise (``_mc33.refine_cubes`` grows the group). Control: without the
+    finer cubes the topology is wrong."""
+    import nrrd
+
+    v, _ = nrrd.read(os.path.join(DATA, "vhf_pelvis.nrrd"))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 200.3, inside="above", width=2)
+    exact = isojax.surface_topology(vol, 200.3)
+    surf = isojax.isosurface(vol, 200.3)
+    mc = isojax.marching_cubes(surf, refine=1, inside="above")
+    assert mc.metadata["unembedded_tunnels"] == 0
+    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
+    assert mc.is_watertight and mc.is_winding_consistent
+    assert not crossing_faces(mc.vertices, mc.faces).any()
+    with monkeypatch.context() as m:
+        m.setattr(_mc33, "refine_cubes", lambda P, F, *a, **k: (P, F, len(a[0])))
+        coarse = isojax.marching_cubes(surf, refine=1, inside="above")
+    assert coarse.metadata["unembedded_tunnels"] > 20
+    assert topology(np.asarray(coarse.faces), len(coarse.vertices)) != exact
+    single = _mc33.refine_cubes
+    with monkeypatch.context() as m:  # groups that never grow: some cubes stay wrong
+        m.setattr(_mc33, "refine_cubes", lambda *a, **k: single(*a, **{**k, "grow": 0}))
+        assert (
+            isojax.marching_cubes(surf, refine=1, inside="above").metadata["unembedded_tunnels"] > 0
+        )
