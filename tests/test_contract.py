@@ -111,6 +111,24 @@ def test_contraction_keeps_a_torus_at_any_density():
     assert wrong >= 1
 
 
+def test_a_seed_on_a_fin_splits_its_face(monkeypatch):
+    """A seed on one of two faces folded 4.6 degrees onto each other (a fin, as marching cubes
+    makes on slabs thinner than a voxel) splits that face: the new face on the fold folds as
+    sharply as the old pair, which the certificate accepts. Control: with the contraction's
+    own fold limit (8 degrees) for that split too, the seed stays unplaced."""
+    from isojax import _contract
+
+    P = np.array([[0, 0, 0], [1, 0, 0], [0.5, 0.04, -1], [0.5, -0.04, -1]], float)
+    F = np.array([[0, 1, 2], [1, 0, 3]])
+    S = (0.45 * P[0] + 0.45 * P[1] + 0.1 * P[2])[None]
+    root, P2, F2 = _contract._split_in(np.array([-1]), P, F, S, 2.0)
+    assert root[0] == 4 and len(F2) == 4 and np.array_equal(P2[4], S[0])
+    assert {tuple(sorted(t)) for t in F2.tolist()} == {(0, 1, 3), (0, 1, 4), (1, 2, 4), (0, 2, 4)}
+    assert not crossing_faces(P2, F2).any()
+    monkeypatch.setattr(_contract, "_OVERLAP", _contract._FOLD)
+    assert _contract._split_in(np.array([-1]), P, F, S, 2.0)[0][0] == -1
+
+
 def test_crossing_faces_is_exact():
     """Two triangles that pierce each other are found, two that only share a vertex or an edge
     (at any dihedral short of flat) are not, and a pair folded flat onto each other is."""
@@ -153,9 +171,8 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
 
 def test_ct_bunny_default_mesh_has_the_exact_components():
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
-    is closed, embedded, of the exact components, and of the exact Euler characteristic but
-    for marching cubes' unembedded tunnels; the repaired restricted Delaunay mesh (negative
-    control) loses hundreds of components."""
+    is closed, embedded and of the exact topology; the repaired restricted Delaunay mesh
+    (negative control) loses hundreds of components."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
     if not path.exists():
@@ -167,10 +184,10 @@ def test_ct_bunny_default_mesh_has_the_exact_components():
     pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
     mesh = isojax.restricted_delaunay(pd, surf)
     md = mesh.metadata
-    k = md["reference"]["unembedded_tunnels"]
+    assert md["reference"]["unembedded_tunnels"] == 0
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     assert not crossing_faces(mesh.vertices, mesh.faces).any()
-    assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == (exact[0], exact[1] + 2 * k)
+    assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == exact
     assert md["isolated_vertices"] <= 0.005 * len(pd.points)
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
