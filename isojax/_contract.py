@@ -6,8 +6,8 @@ triangulation of the samples is not homeomorphic to the surface. :func:`contract
 same samples with the surface's topology instead:
 
 1. **The surface's own mesh.** :func:`isojax.marching_cubes` of the trilinear interpolant:
-   closed, embedded, of the exact topology but for its unembedded tunnels
-   (:mod:`isojax._mc33`). Its vertices lie on the surface (the interpolant is linear along
+   closed, embedded, of the exact topology (:mod:`isojax._mc33`, but for the rare cube it
+   cannot fix). Its vertices lie on the surface (the interpolant is linear along
    every grid line).
 2. **Regions.** Each sample takes the nearest mesh vertex not taken by another (within its 8
    nearest), which moves onto the sample. A multi-source Dijkstra over the mesh's edges

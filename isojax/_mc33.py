@@ -17,9 +17,14 @@ corrects, per brick of :func:`isojax.marching_cubes`, the two kinds found on the
 
 A change that would give an edge more than two triangles is not made, nor a band that
 crosses itself (:func:`_embedded_band` tries every start; the bunny has 8 such cubes at
-``refine=1``, 1 at ``refine=2``, each two disks instead of an annulus, Euler characteristic
-2 too high: counted in ``marching_cubes(...).metadata["unembedded_tunnels"]``). Left as
-skimage makes them: cubes where it merges or splits pieces (4 on the pelvis).
+``refine=1``). :func:`fix` returns those cubes, and any other cube with an ambiguous face
+or of case 4 whose triangles are not the interpolant's pieces, as many and of the same
+Euler characteristic as the slice sweep finds (:func:`_mismatched`: cubes where skimage
+merges or splits pieces, or decides a face otherwise than the neighbour's mesh needs).
+:func:`refine_cubes` meshes them again 4 or 8 times finer and stitches them in (at
+``refine=1``: the bunny's 8, all of the pelvis's at 200.3, all but 1 of its 133 at 200.5);
+a cube left, counted in ``marching_cubes(...).metadata["unembedded_tunnels"]``, keeps
+skimage's mesh.
 
 The test (:func:`tunnel`). Flip the axes so that the minority corners are ``000`` and
 ``111``. In the slice ``z = t`` the interpolant is bilinear with corner values ``A(t)``,

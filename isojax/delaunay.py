@@ -294,8 +294,8 @@ def restricted_delaunay(
         ``certified`` (no violation left). Refinement does not yet certify every input.
         With ``exact`` (closed surfaces): ``method`` (``"restricted Delaunay"`` or
         ``"contracted marching cubes"``), ``reference`` (marching cubes' ``euler``,
-        ``components``, ``refine`` and ``unembedded_tunnels``: each leaves its Euler
-        characteristic 2 above the surface's), ``components``, and for a contracted mesh
+        ``components``, ``refine`` and ``unembedded_tunnels``: cubes it could not make the
+        interpolant's, usually 0), ``components``, and for a contracted mesh
         ``inserted`` (its extra vertices, after the samples), ``unplaced`` (samples in no
         triangle), ``embedded`` (no face crosses another, by an exact test of the whole
         mesh) and ``certified`` (closed, manifold, embedded, every sample used, and the
@@ -386,9 +386,9 @@ def restricted_delaunay(
 def _reference(surf, inside, n):
     """(marching cubes, its topology): :func:`isojax.marching_cubes` of the surface in the
     samples' (cells') frame, refined (at most 3 fine cells per voxel edge) until it has 3
-    vertices per sample, so that every sample finds a vertex of its own. (Refining further
-    where a tunnel is left unembedded, ``isojax._mc33``, fixed 7 of the bunny's 8 at 4x the
-    time and twice the vertices left: not done.)"""
+    vertices per sample, so that every sample finds a vertex of its own. (Where skimage
+    decides a cube wrongly and no local fix corrects it, ``marching_cubes`` meshes that cube
+    again finer: ``isojax._mc33.refine_cubes``.)"""
     from .quality import _components, marching_cubes
 
     aligned = dataclasses.replace(surf, frame=None)
