@@ -171,8 +171,8 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
 
 def test_ct_bunny_default_mesh_has_the_exact_components():
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
-    is closed, embedded and of the exact topology; the repaired restricted Delaunay mesh
-    (negative control) loses hundreds of components."""
+    is certified: closed, embedded, every sample used, of the exact topology; the repaired
+    restricted Delaunay mesh (negative control) loses hundreds of components."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
     if not path.exists():
@@ -188,7 +188,7 @@ def test_ct_bunny_default_mesh_has_the_exact_components():
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     assert not crossing_faces(mesh.vertices, mesh.faces).any()
     assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == exact
-    assert md["isolated_vertices"] <= 0.005 * len(pd.points)
+    assert md["isolated_vertices"] == 0 and md["unplaced"] == 0 and md["certified"]
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
 
