@@ -42,7 +42,9 @@ _MAX_VERTICES = 60_000_000
 # fine-node values within this fraction of the largest cell range of the level are moved to
 # +-that distance, so that every mesh vertex lies at least this fraction of a fine edge away from
 # both ends of its edge: it keeps the edge identifiable from skimage's float32 coordinates
-_NUDGE = 2.0**-14
+# (2 ulps below 64, a brick's extent: _BRICK_FINE_CELLS); 2^-14 changed the topology near
+# pinches on finer grids (docs/design.md §7)
+_NUDGE = 2.0**-17
 
 
 # --------------------------------------------------------------------------- marching cubes
@@ -137,9 +139,11 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
 
     Notes
     -----
-    Fine-node values closer to the level than ``2^-14`` of the largest cell range are moved to
+    Fine-node values closer to the level than ``2^-17`` of the largest cell range are moved to
     that distance (moving the surface by at most about that fraction of a fine cell times the
-    ratio of the largest to the local gradient), so that no vertex sits on a grid node.
+    ratio of the largest to the local gradient), so that no vertex sits on a grid node: each
+    lies at least 2 float32 ulps (of skimage's brick coordinates, below 64) from its edge's
+    ends. Near a pinch the move can change a face's decision (docs/design.md §7).
 
     >>> import isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(24, 0.3), 0.0)
