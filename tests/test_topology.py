@@ -11,7 +11,7 @@ from skimage.measure import marching_cubes as skimage_mc
 from test_refine import topology
 
 import isojax
-from isojax import _mc33
+from isojax import _mc33, quality
 from isojax._embed import crossing_faces
 from isojax.topology import EDGES, FACES, _cubes
 
@@ -291,8 +291,9 @@ def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     """The CT bunny at 1000.5, closed: skimage misses 9 tunnels at ambiguous faces and makes 78
     false ones in case 4; isojax's marching cubes, with both fixed (bands, caps, and the cubes
     no band fixes meshed again finer), is watertight, consistently wound and embedded, of the
-    exact components and Euler characteristic. Negative controls: without the finer cubes,
-    the missed tunnels whose every band crosses itself stay two disks (+2 each); the band of
+    exact components and Euler characteristic, at 1 and 3 fine cells per voxel. Negative
+    controls: without the finer cubes, the missed tunnels whose every band crosses itself stay
+    two disks (+2 each); the earlier nudge off the level makes refine 3 wrong; the band of
     the earlier rule (from the vertex of b nearest a[0]) makes faces that cross."""
     import nrrd
 
@@ -315,6 +316,14 @@ def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     k = coarse.metadata["unembedded_tunnels"]
     comps, chi = topology(np.asarray(coarse.faces), len(coarse.vertices))
     assert 0 < k < 9 and comps == exact[0] and chi == exact[1] + 2 * k
+    # at 3 fine cells per voxel too; the control: the earlier nudge off the level (2^-14 of
+    # the largest cell range) moves face-centre nodes near a pinch across a face's decision
+    fine = isojax.marching_cubes(surf, refine=3, inside="above")
+    assert topology(np.asarray(fine.faces), len(fine.vertices)) == exact
+    with monkeypatch.context() as m:
+        m.setattr(quality, "_NUDGE", 2.0**-14)
+        nudged = isojax.marching_cubes(surf, refine=3, inside="above")
+    assert topology(np.asarray(nudged.faces), len(nudged.vertices)) != exact
 
     def nearest_start(a, b, verts, cube):
         pos = verts - cube
