@@ -22,7 +22,7 @@ or of case 4 whose triangles are not the interpolant's pieces, as many and of th
 Euler characteristic as the slice sweep finds (:func:`_mismatched`: cubes where skimage
 merges or splits pieces, or decides a face otherwise than the neighbour's mesh needs).
 :func:`refine_cubes` meshes them again 4 or 8 times finer and stitches them in (at
-``refine=1``: the bunny's 8, all of the pelvis's at 200.3, all but 1 of its 133 at 200.5);
+``refine=1``: the bunny's 8, the pelvis's 124 at 200.3, all but 2 of its 119 at 200.5);
 a cube left, counted in ``marching_cubes(...).metadata["unembedded_tunnels"]``, keeps
 skimage's mesh.
 
