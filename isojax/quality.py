@@ -246,7 +246,7 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
         )
     vertices = o + positions * hf
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
-    mesh.metadata["unembedded_tunnels"] = left  # left as two disks: isojax._mc33
+    mesh.metadata["unembedded_tunnels"] = left  # cubes left as skimage made them (_mc33)
     return _frame.mesh_to_world(_frame.of(surf), mesh)  # scanner coordinates, faces outward
 
 
