@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .topology import EDGES, FACES, OFFSETS, _cubes, ambiguous_faces
+from .topology import EDGES, FACES, OFFSETS, _cubes, ambiguous_faces, tie_faces
 
 
 def opposite_pair(corners: np.ndarray) -> np.ndarray:
@@ -193,12 +193,17 @@ def _band(a, b, pos, j0):
     return tris
 
 
-def _tubes(corners, cubes, verts, faces, shape):
-    """Per cube with an ambiguous face that holds one tunnel (one piece, Euler characteristic
-    0) where skimage made two disks: (the cube, their faces' rows, the band that joins them);
-    and the cubes where no band is embedded (left as two disks)."""
+def _sweep(corners):
+    """Per cube (``corners`` (m, 8)), by the slice sweep (:func:`isojax.topology._cubes`):
+    (the Euler characteristic of its surface, its number of pieces)."""
     disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
-    pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
+    return disks, np.array([len(set(r)) for r in roots.tolist()], np.int64) - 1
+
+
+def _tubes(disks, pieces, cubes, verts, faces, shape):
+    """Per cube with an ambiguous face that holds one tunnel (one piece, Euler characteristic
+    0, by :func:`_sweep`) where skimage made two disks: (the cube, their faces' rows, the band
+    that joins them); and the cubes where no band is embedded (left as two disks)."""
     one = (pieces == 1) & (disks == 0)
     cubes = cubes[one]
     order, lo, hi = _by_cube(cubes, verts, faces, shape)
@@ -247,30 +252,23 @@ def _embedded_band(a, b, verts, cube):
     return best
 
 
-def _mismatched(corners, cubes, verts, faces, shape):
+def _mismatched(corners, disks, pieces, cubes, verts, faces, shape):
     """(k, 3): the cubes whose triangles are not the interpolant's pieces, as many and of the
-    same Euler characteristic as the slice sweep finds (:func:`isojax.topology._cubes`)."""
+    same Euler characteristic as :func:`_sweep` finds (``disks``, ``pieces``). A cube with a
+    face saddle exactly on the level has no topology and passes."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    if cubes.shape[0] == 0:
+    m = cubes.shape[0]
+    if m == 0:
         return np.zeros((0, 3), np.int64)
-    disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
-    pieces = np.array([len(set(r)) for r in roots.tolist()]) - 1
-    key = np.ravel_multi_index(tuple(cubes.T), tuple(shape))
-    cen = np.floor(verts[faces].mean(axis=1)).astype(np.int64)
-    fkey = np.ravel_multi_index(tuple(np.clip(cen, 0, shape - 1).T), tuple(shape))
-    order = np.argsort(key)
-    at = np.searchsorted(key[order], fkey)
-    at = np.minimum(at, len(key) - 1)
-    mine = key[order][at] == fkey
-    cube = order[at[mine]]  # per face of a checked cube: its row
-    f = faces[mine]
-    m = len(key)
+    order, lo, hi = _by_cube(cubes, verts, faces, shape)
+    cube = np.repeat(np.arange(m), hi - lo)  # per face of a checked cube: its row
+    f = faces[np.concatenate([order[a:b] for a, b in zip(lo, hi, strict=True)])]
     nv = verts.shape[0]
     n_f = np.bincount(cube, minlength=m)
-    node = np.unique(cube[:, None] * nv + f, return_inverse=True)
-    nodes, inv = node[0], node[1].reshape(-1, 3)
+    nodes, inv = np.unique(cube[:, None] * nv + f, return_inverse=True)
+    inv = inv.reshape(-1, 3)
     n_v = np.bincount(nodes // nv, minlength=m)
     e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 3, 2), axis=2)
     ekey = np.unique((np.repeat(cube, 3) * nv + e[..., 0].ravel()) * nv + e[..., 1].ravel())
@@ -279,10 +277,8 @@ def _mismatched(corners, cubes, verts, faces, shape):
     g = coo_matrix((np.ones(2 * len(f)), (inv[:, [0, 1]].ravel(), inv[:, [1, 2]].ravel())), (k, k))
     _, label = connected_components(g, directed=False)
     n_p = np.bincount(np.unique(nodes // nv * k + label) // k, minlength=m)
-    f4 = corners[:, FACES]
-    tie = (ambiguous_faces(corners) & (f4[..., 0] * f4[..., 3] == f4[..., 1] * f4[..., 2])).any(1)
-    bad = ((n_p != pieces) | (n_v - n_e + n_f != disks)) & ~tie  # a tie has no topology
-    return cubes[bad]
+    bad = (n_p != pieces) | (n_v - n_e + n_f != disks)
+    return cubes[bad & ~tie_faces(corners).any(axis=1)]
 
 
 def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarray):
@@ -301,17 +297,19 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     shape = np.array(vals.shape, np.int64)
     four = opposite_pair(corners)
     ambiguous = ambiguous_faces(corners).any(axis=1)
+    checked = four | ambiguous
+    disks, pieces = _sweep(corners[checked])
     cubes_fixed = []  # (cube, rows dropped, faces added)
     wrong = []
     if four.any():
         cubes_fixed += _caps(corners[four], cubes[four], verts, faces, shape)
-    pick = ambiguous & ~four
+    pick = (ambiguous & ~four)[checked]
     if pick.any():
-        tubes, wrong = _tubes(corners[pick], cubes[pick], verts, faces, shape)
+        tubes, wrong = _tubes(disks[pick], pieces[pick], cubes[checked][pick], verts, faces, shape)
         cubes_fixed += tubes
 
     def result(out, fixed):
-        bad = _mismatched(corners[four | ambiguous], cubes[four | ambiguous], verts, out, shape)
+        bad = _mismatched(corners[checked], disks, pieces, cubes[checked], verts, out, shape)
         w = np.array(wrong, np.int64).reshape(-1, 3)
         return out, len(fixed), np.unique(np.concatenate([w, bad]), axis=0)
 

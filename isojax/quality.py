@@ -226,13 +226,12 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
             i = int(np.searchsorted(uniq, key))
             return i if i < uniq.size and uniq[i] == key else -1
 
-        cell_key = np.ravel_multi_index(tuple(ijk.T), tuple(ijk.max(axis=0) + 1))  # sorted
+        cell_dims = tuple(ijk.max(axis=0) + 1)
+        cell_key = np.ravel_multi_index(tuple(ijk.T), cell_dims)  # sorted: ijk is unique'd
         corner_at = np.array([(n & 1, (n >> 1) & 1, n >> 2) for n in range(8)])
 
         def corners_of(q):  # the fine cube's node values, bit for bit as its brick had them
-            row = np.searchsorted(
-                cell_key, np.ravel_multi_index(tuple(q // r), tuple(ijk.max(axis=0) + 1))
-            )
+            row = np.searchsorted(cell_key, np.ravel_multi_index(tuple(q // r), cell_dims))
             vals = _brick_values(corners[row][None], weights, c, tol)[0]
             return vals[tuple((q % r + corner_at).T)]
 

@@ -193,11 +193,11 @@ def ambiguous_faces(corners: np.ndarray) -> np.ndarray:
     return (a == d) & (b == c) & (a != b)
 
 
-def _face_ties(corners: np.ndarray) -> int:
-    """How many (cube, face) pairs have an ambiguous face whose saddle is exactly the level."""
+def tie_faces(corners: np.ndarray) -> np.ndarray:
+    """(m, 6) bool: the face is ambiguous and its saddle is exactly the level."""
     f = corners[:, FACES]
     g = f[..., 0] * f[..., 3] - f[..., 1] * f[..., 2]
-    return int((ambiguous_faces(corners) & (g == 0)).sum())
+    return ambiguous_faces(corners) & (g == 0)
 
 
 def surface_topology(values, level) -> tuple[int, int]:
@@ -258,7 +258,7 @@ def surface_topology(values, level) -> tuple[int, int]:
         return 0, 0
     node = ijk[:, None, :] + OFFSETS[None]
     corners = d[node[..., 0], node[..., 1], node[..., 2]]
-    ties = _face_ties(corners)
+    ties = int(tie_faces(corners).sum())  # (cube, face) pairs with a saddle on the level
     if ties:
         # a face saddle exactly on the level: the surface pinches to a point there and has no
         # topology; count it just above the level (no voxel changes side)

@@ -119,6 +119,11 @@ def test_missed_tunnels_become_one_band():
     assert found - left >= 3
 
 
+def _no_finer_cubes(P, F, cubes, *args, **kwargs):
+    """``_mc33.refine_cubes`` that leaves every cube as it was (the negative control)."""
+    return P, F, len(cubes)
+
+
 def test_cubes_no_band_fixes_are_meshed_again_finer():
     """The cubes of the test above where every band crosses itself: isojax.marching_cubes meshes
     each again 4 or 8 times finer (a sub-box of a trilinear cube is one), and the result is
@@ -150,7 +155,7 @@ def test_cubes_no_band_fixes_are_meshed_again_finer():
         crossed = sum(np.sign(c[i]) != np.sign(c[j]) for i, j in EDGES)
         assert on_edge.sum() == crossed
         with pytest.MonkeyPatch.context() as m:
-            m.setattr(_mc33, "refine_cubes", lambda P, F, *a, **k: (P, F, len(a[0])))
+            m.setattr(_mc33, "refine_cubes", _no_finer_cubes)
             old = isojax.marching_cubes(surf, refine=1)
         assert topology(np.asarray(old.faces), len(old.vertices)) == (2, 2)
         assert old.metadata["unembedded_tunnels"] == 1
@@ -311,7 +316,7 @@ def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     assert mc.metadata["unembedded_tunnels"] == 0
     assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
     with monkeypatch.context() as m:
-        m.setattr(_mc33, "refine_cubes", lambda P, F, *a, **k: (P, F, len(a[0])))
+        m.setattr(_mc33, "refine_cubes", _no_finer_cubes)
         coarse = isojax.marching_cubes(surf, refine=1, inside="above")
     k = coarse.metadata["unembedded_tunnels"]
     comps, chi = topology(np.asarray(coarse.faces), len(coarse.vertices))
@@ -356,7 +361,7 @@ def test_pelvis_marching_cubes_has_the_exact_topology(monkeypatch):
     assert mc.is_watertight and mc.is_winding_consistent
     assert not crossing_faces(mc.vertices, mc.faces).any()
     with monkeypatch.context() as m:
-        m.setattr(_mc33, "refine_cubes", lambda P, F, *a, **k: (P, F, len(a[0])))
+        m.setattr(_mc33, "refine_cubes", _no_finer_cubes)
         coarse = isojax.marching_cubes(surf, refine=1, inside="above")
     assert coarse.metadata["unembedded_tunnels"] > 20
     assert topology(np.asarray(coarse.faces), len(coarse.vertices)) != exact
