@@ -21,8 +21,8 @@ same samples with the surface's topology instead:
    1999), so the result has the mesh's topology, whatever the sampling density. Each
    collapse (and each move in step 2) must also leave the mesh **embedded**: no changed
    triangle may cross another, turn over or fold over a neighbour (exact segment-triangle
-   tests against the faces at its vertices, then every face whose box meets its own, from a
-   grid of the faces' boxes). A vertex that cannot be collapsed is kept: an *extra*
+   tests against every face whose box meets its own, from a grid of the faces' boxes). A
+   vertex that cannot be collapsed is kept: an *extra*
    vertex, a surface point like the samples.
 4. **Flips.** An edge is flipped where that raises the smallest angle of its two triangles
    (Lawson's rule, which in the plane gives the Delaunay triangulation; each flip raises
@@ -75,27 +75,33 @@ _CANDIDATES = 8  # nearest mesh vertices tried as a sample's root
 
 @numba.njit(cache=True)
 def _cells(b, lo, g, dims):
-    out = np.empty(6, np.int64)
-    for k in range(3):
-        out[k] = min(dims[k] - 1, max(0, int(np.floor((b[k] - lo[k]) / g))))
-        out[3 + k] = min(dims[k] - 1, max(0, int(np.floor((b[3 + k] - lo[k]) / g))))
-    return out
+    """The grid cells (lowest and highest index per axis) that the box ``b`` meets."""
+    i0 = min(dims[0] - 1, max(0, int(np.floor((b[0] - lo[0]) / g))))
+    j0 = min(dims[1] - 1, max(0, int(np.floor((b[1] - lo[1]) / g))))
+    k0 = min(dims[2] - 1, max(0, int(np.floor((b[2] - lo[2]) / g))))
+    i1 = min(dims[0] - 1, max(0, int(np.floor((b[3] - lo[0]) / g))))
+    j1 = min(dims[1] - 1, max(0, int(np.floor((b[4] - lo[1]) / g))))
+    k1 = min(dims[2] - 1, max(0, int(np.floor((b[5] - lo[2]) / g))))
+    return i0, j0, k0, i1, j1, k1
 
 
 @numba.njit(cache=True)
 def _grid_add(fi, F, P, grid):
     """Add face ``fi`` (its current shape) to the grid cells its box meets.
 
-    ``grid`` = (lo, g, dims, head, node face, node next, node version, face version, [nodes
-    used]); the face's older nodes become stale, and :func:`_clear` unlinks stale and dead
-    nodes as it meets them. Returns the grid (its node arrays may have grown).
+    ``grid`` = (lo, g, dims, head, node face, node next, node version, face version, face
+    boxes, [nodes used]); the face's older nodes become stale, and :func:`_clear` unlinks
+    stale and dead nodes as it meets them. Returns the grid (its node arrays may have grown).
     """
-    lo, g, dims, head, nface, nnext, nver, fver, used = grid
+    lo, g, dims, head, nface, nnext, nver, fver, fbox, used = grid
     fver[fi] += 1
-    b = _cells(_box(P, F[fi], 0.0), lo, g, dims)
-    for i in range(b[0], b[3] + 1):
-        for j in range(b[1], b[4] + 1):
-            for k in range(b[2], b[5] + 1):
+    b = _box(P, F[fi], 0.0)
+    for c in range(6):
+        fbox[fi, c] = b[c]
+    i0, j0, k0, i1, j1, k1 = _cells(b, lo, g, dims)
+    for i in range(i0, i1 + 1):
+        for j in range(j0, j1 + 1):
+            for k in range(k0, k1 + 1):
                 c = (i * dims[1] + j) * dims[2] + k
                 u = used[0]
                 if u == nface.shape[0]:
@@ -107,7 +113,7 @@ def _grid_add(fi, F, P, grid):
                 nnext[u] = head[c]
                 head[c] = u
                 used[0] = u + 1
-    return lo, g, dims, head, nface, nnext, nver, fver, used
+    return lo, g, dims, head, nface, nnext, nver, fver, fbox, used
 
 
 @numba.njit(cache=True)
@@ -116,25 +122,59 @@ def _new_grid(F, P, lo, g, dims):
     nf = F.shape[0]
     grid = (lo, g, dims, np.full(dims[0] * dims[1] * dims[2], -1, np.int64),
             np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64),
-            np.zeros(nf, np.int64), np.zeros(1, np.int64))  # fmt: skip
+            np.zeros(nf, np.int64), np.empty((nf, 6)), np.zeros(1, np.int64))  # fmt: skip
     for i in range(nf):
         grid = _grid_add(i, F, P, grid)
     return grid
 
 
 @numba.njit(cache=True)
-def _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
-    """The triangles ``new`` (k, 3) are not degenerate, cross neither each other nor a live
-    face at a vertex of ``ring`` (except faces with ``skip[f] == q``: those they replace).
+def _compact(grid):
+    """The grid with each cell's live nodes stored together, in their order (the walks of
+    :func:`_clear` then read memory in sequence); stale and dead nodes dropped."""
+    lo, g, dims, head, nface, nnext, nver, fver, fbox, used = grid
+    n = 0
+    for c in range(head.shape[0]):
+        s = head[c]
+        while s >= 0:
+            n += nver[s] == fver[nface[s]]
+            s = nnext[s]
+    m = max(2 * n, 1024)
+    face, nxt, ver = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
+    u = 0
+    for c in range(head.shape[0]):
+        s = head[c]
+        head[c] = -1
+        while s >= 0:
+            f = nface[s]
+            if nver[s] == fver[f]:
+                if head[c] < 0:
+                    head[c] = u
+                else:
+                    nxt[u - 1] = u
+                face[u], ver[u], nxt[u] = f, nver[s], -1
+                u += 1
+            s = nnext[s]
+    used[0] = u
+    return lo, g, dims, head, face, nxt, ver, fver, fbox, used
 
-    The faces at the ring's vertices first (the likely ones), then every face whose box
-    meets a new face's (``grid``, :func:`_grid_add`). ``seen[-1]`` counts the calls, to
-    visit each face once.
+
+@numba.njit(cache=True)
+def _clear(new, old, F, P, seen, scale, grid):
+    """The triangles ``new`` (k, 3) are not degenerate and cross neither each other nor a
+    live face but the faces ``old``, those they replace.
+
+    Every live face whose box meets a new face's is tested: the grid (:func:`_grid_add`)
+    is walked once over the cells of the new faces' common box. ``seen[-1]`` counts the
+    calls, to test each face once.
     """
     tol = scale * 1e-7
     k = new.shape[0]
     nrm = np.empty((k, 3))
     box = np.empty((k, 6))
+    ub = np.empty(6)
+    ub[:3] = np.inf
+    ub[3:] = -np.inf
     for i in range(k):
         t = new[i]
         n = _normal(P, t[0], t[1], t[2])
@@ -142,61 +182,52 @@ def _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
             return False
         nrm[i, 0], nrm[i, 1], nrm[i, 2] = n
         b = _box(P, t, scale * _EPS)
-        for c in range(6):
+        for c in range(3):
             box[i, c] = b[c]
+            box[i, 3 + c] = b[3 + c]
+            ub[c] = min(ub[c], b[c])
+            ub[3 + c] = max(ub[3 + c], b[3 + c])
         for j in range(i):
             if _crosses(P, t, n, new[j], (nrm[j, 0], nrm[j, 1], nrm[j, 2]), tol, _FOLD):
                 return False
     seen[-1] += 1
     mark = seen[-1]
-    for w in ring:
-        j = vhead[w]
-        while j >= 0:
-            f = vf[j]
-            j = vn[j]
-            if not falive[f] or skip[f] == q or seen[f] == mark:
-                continue
-            seen[f] = mark
-            g = F[f]
-            bg = _box(P, g, 0.0)
-            ng = (np.nan, 0.0, 0.0)
-            for i in range(k):
-                if _apart((box[i, 0], box[i, 1], box[i, 2], box[i, 3], box[i, 4], box[i, 5]), bg):
-                    continue
-                if ng[0] != ng[0]:
-                    ng = _normal(P, g[0], g[1], g[2])
-                if _crosses(P, new[i], (nrm[i, 0], nrm[i, 1], nrm[i, 2]), g, ng, tol, _FOLD):
-                    return False
-    # every other face whose box meets a new face's
-    lo, gs, dims, head, nface, nnext, nver, fver, used = grid
-    for i in range(k):
-        bi = (box[i, 0], box[i, 1], box[i, 2], box[i, 3], box[i, 4], box[i, 5])
-        ni = (nrm[i, 0], nrm[i, 1], nrm[i, 2])
-        cb = _cells(bi, lo, gs, dims)
-        for x in range(cb[0], cb[3] + 1):
-            for y in range(cb[1], cb[4] + 1):
-                for z in range(cb[2], cb[5] + 1):
-                    c = (x * dims[1] + y) * dims[2] + z
-                    s = head[c]
-                    prev = -1
-                    while s >= 0:
-                        f = nface[s]
-                        nxt = nnext[s]
-                        if not falive[f] or nver[s] != fver[f]:  # stale: unlink
-                            if prev < 0:
-                                head[c] = nxt
-                            else:
-                                nnext[prev] = nxt
-                            s = nxt
-                            continue
-                        prev = s
+    for f in old:
+        seen[f] = mark
+    lo, gs, dims, head, nface, nnext, nver, fver, fbox, used = grid
+    x0, y0, z0, x1, y1, z1 = _cells((ub[0], ub[1], ub[2], ub[3], ub[4], ub[5]), lo, gs, dims)
+    for x in range(x0, x1 + 1):
+        for y in range(y0, y1 + 1):
+            for z in range(z0, z1 + 1):
+                c = (x * dims[1] + y) * dims[2] + z
+                s = head[c]
+                prev = -1
+                while s >= 0:
+                    f = nface[s]
+                    nxt = nnext[s]
+                    if nver[s] != fver[f]:  # stale (or dead): unlink
+                        if prev < 0:
+                            head[c] = nxt
+                        else:
+                            nnext[prev] = nxt
                         s = nxt
-                        if skip[f] == q or seen[f] == mark:
+                        continue
+                    prev = s
+                    s = nxt
+                    if seen[f] == mark:
+                        continue
+                    seen[f] = mark
+                    bf = (fbox[f, 0], fbox[f, 1], fbox[f, 2], fbox[f, 3], fbox[f, 4], fbox[f, 5])
+                    ng = (np.nan, 0.0, 0.0)
+                    for i in range(k):
+                        if _apart((box[i, 0], box[i, 1], box[i, 2], box[i, 3], box[i, 4],
+                                   box[i, 5]), bf):  # fmt: skip
                             continue
                         g = F[f]
-                        if _apart(bi, _box(P, g, 0.0)):
-                            continue
-                        if _crosses(P, new[i], ni, g, _normal(P, g[0], g[1], g[2]), tol, _FOLD):
+                        if ng[0] != ng[0]:
+                            ng = _normal(P, g[0], g[1], g[2])
+                        ni = (nrm[i, 0], nrm[i, 1], nrm[i, 2])
+                        if _crosses(P, new[i], ni, g, ng, tol, _FOLD):
                             return False
     return True
 
@@ -322,9 +353,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     falive = np.ones(nf, np.bool_)
     vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
     grid = _new_grid(F, P, lo, g, dims)
-    skip = np.zeros(nf, np.int64)
     seen = np.zeros(nf + 1, np.int64)
-    q = 0
     stamp = np.zeros(nv, np.int64)
     sq = 0
 
@@ -339,15 +368,11 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                 continue
             fl = _faces_of(a, F, falive, vhead, vf, vn)
             new = np.empty((len(fl), 3), np.int64)
-            q += 1
             for m in range(len(fl)):
                 new[m] = F[fl[m]]
-                skip[fl[m]] = q
             old = P[a].copy()
             P[a] = seeds[s]
-            sq += 1
-            ring = _ring(a, F, falive, vhead, vf, vn, stamp, sq)
-            good = _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid)
+            good = _clear(new, fl, F, P, seen, scale, grid)
             if good:
                 root[s] = a
                 isroot[a] = True
@@ -376,13 +401,12 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     nflip = 0
     for phase in range(2):
         if phase == 1:
-            nf_, grid = _flips(
-                P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid
-            )
+            nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)
             nflip += nf_
-            q += 4 * F.shape[0] + 1  # past every mark _flips used
             vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
         for it in range(nv):
+            if it % 65536 == 0:
+                grid = _compact(grid)
             a = order[it]
             if isroot[a] or not valive[a] or frozen[a] or ncomp[comp[a]] <= 4:
                 continue
@@ -404,7 +428,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                 if frozen[t]:
                     continue
                 sq += 1
-                tring = _ring(t, F, falive, vhead, vf, vn, stamp, sq)
+                _ring(t, F, falive, vhead, vf, vn, stamp, sq)  # stamps its vertices
                 if stamp[a] != sq:
                     continue  # not adjacent
                 tmark = sq
@@ -422,12 +446,10 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                             common += 1
                 if common != 2 or nshared != 2:
                     continue  # the link condition
-                q += 1
                 new = np.empty((len(fl) - 2, 3), np.int64)
                 ok = True
                 m = 0
                 for fi in fl:
-                    skip[fi] = q
                     if not (F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t):
                         n0 = _normal(P, F[fi, 0], F[fi, 1], F[fi, 2])
                         for c in range(3):
@@ -438,16 +460,12 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                         m += 1
                 if not ok:
                     continue
-                sq += 1
-                ring = _ring(a, F, falive, vhead, vf, vn, stamp, sq)
-                for b in tring:
-                    if stamp[b] != sq:
-                        ring.append(b)
-                if not _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
+                if not _clear(new, fl, F, P, seen, scale, grid):
                     continue
                 for fi in fl:
                     if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
                         falive[fi] = False
+                        grid[7][fi] += 1  # its grid nodes are stale
                     else:
                         for c in range(3):
                             if F[fi, c] == a:
@@ -459,13 +477,13 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                 par[a] = t
                 ncomp[comp[a]] -= 1
                 break
-    nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid)
+    nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)
     nflip += nf_
     return root, valive, falive, nflip
 
 
 @numba.njit(cache=True)
-def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scale, grid):
+def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid):
     """The flips of step 4 on the live faces, in place. The vertex-face lists gain the
     new incidences but keep stale ones (rebuild them before collapsing)."""
     nv = P.shape[0]
@@ -481,7 +499,7 @@ def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scal
             stack.append((a, b))
     nflip = 0
     new = np.empty((2, 3), np.int64)
-    ring = np.empty(4, np.int64)
+    old = np.empty(2, np.int64)
     while len(stack) > 0:
         a, b = stack.pop()
         ka, kb = a * nv + b, b * nv + a
@@ -509,11 +527,8 @@ def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, q, scal
             continue  # the new pair must be flat (the old one may fold: a sliver's normal)
         new[0, 0], new[0, 1], new[0, 2] = c, a, d
         new[1, 0], new[1, 1], new[1, 2] = d, b, c
-        q += 1
-        skip[fi] = q
-        skip[gi] = q
-        ring[0], ring[1], ring[2], ring[3] = a, b, c, d
-        if not _clear(new, ring, skip, q, F, falive, P, vhead, vf, vn, seen, scale, grid):
+        old[0], old[1] = fi, gi
+        if not _clear(new, old, F, P, seen, scale, grid):
             continue
         F[fi, 0], F[fi, 1], F[fi, 2] = c, a, d
         F[gi, 0], F[gi, 1], F[gi, 2] = d, b, c
@@ -551,9 +566,8 @@ def _reflip(P, F, frozen, scale, lo, g, dims):
     falive = np.ones(F.shape[0], np.bool_)
     vhead, vtail, vf, vn, used = _vertex_faces(F, falive, P.shape[0])
     grid = _new_grid(F, P, lo, g, dims)
-    skip = np.zeros(F.shape[0], np.int64)
     seen = np.zeros(F.shape[0] + 1, np.int64)
-    return _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, skip, seen, 0, scale, grid)[0]
+    return _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)[0]
 
 
 class Prepared(NamedTuple):
