@@ -412,7 +412,7 @@ def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8), grow=
                     closed.update(_dir_edges(t))
                     rows.append(r)
 
-    state = dict(pts=[P], n=P.shape[0], shared={})
+    state = dict(base=P, extra=np.zeros((0, 3)), n=P.shape[0], shared={})
     # groups: face-adjacent cubes
     ck = key(cubes)
     six = np.vstack([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)])
@@ -449,13 +449,7 @@ def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8), grow=
                 if len(set(edges)) != len(edges):
                     continue  # a repeated direction: an edge of three faces, or a turned one
                 used = np.unique(faces_now)
-                extra = np.concatenate(state["pts"][1:] + [new_v, np.zeros((1, 3))])
-                n0 = P.shape[0]
-                at = np.where(
-                    (used < n0)[:, None],
-                    P[np.minimum(used, n0 - 1)],
-                    extra[np.maximum(used - n0, 0)],
-                )
+                at = _positions(dict(state, extra=np.concatenate([state["extra"], new_v])), used)
                 if crossing_faces(at, np.searchsorted(used, faces_now))[len(trial) :].any():
                     continue
                 for i in gone:
@@ -463,11 +457,12 @@ def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8), grow=
                     for e in _dir_edges(local[i]):
                         if e2f.get(e) == i:
                             del e2f[e]
-                state["pts"].append(new_v)
+                state["extra"] = np.concatenate([state["extra"], new_v])
                 state["n"] += len(new_v)
                 state["shared"].update(new_keys)
-                for t in added:
-                    add(t, _cube_of(state, t))
+                cube = np.floor(_positions(state, np.reshape(added, (-1, 3))).mean(axis=1))
+                for t, c in zip(added, cube.astype(np.int64).tolist(), strict=True):
+                    add(t, tuple(c))
                 done.update(group)
                 group = []
                 break
@@ -479,7 +474,7 @@ def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8), grow=
     keep = np.ones(F.shape[0], bool)
     keep[rows] = False
     tail = np.array([t for t, a in zip(local, alive, strict=True) if a], np.int64).reshape(-1, 3)
-    return np.concatenate(state["pts"]), np.concatenate([F[keep], tail]), left
+    return np.concatenate([P, state["extra"]]), np.concatenate([F[keep], tail]), left
 
 
 def _dir_edges(t):
@@ -537,7 +532,7 @@ def _stitch(group, k, subs, own, local, e2f, closed, state, edge_vertex):
                 return None, blockers
         nb = e2f.get((b, a))
         if path[-1] != b:  # the face was decided otherwise: the cube across it joins
-            m = 0.5 * (_position(state, a) + _position(state, b))
+            m = _positions(state, [a, b]).mean(axis=0)
             axis = int(np.argmin(np.abs(m - np.rint(m))))
             c = np.floor(m).astype(np.int64)
             c[axis] = int(np.rint(m[axis]))
@@ -582,16 +577,11 @@ def _fan(t, paths):
     return [(apex, ring[j], ring[j + 1]) for j in range(1, len(ring) - 1)]
 
 
-def _position(state, v):
-    """The position of vertex ``v`` (of the mesh, or new)."""
-    for part in state["pts"]:
-        if v < len(part):
-            return part[v]
-        v -= len(part)
-    raise IndexError(v)
-
-
-def _cube_of(state, t):
-    """The cube that holds the centroid of face ``t``."""
-    p = sum(_position(state, v) for v in t) / 3
-    return tuple(np.floor(p).astype(np.int64).tolist())
+def _positions(state, v):
+    """The positions of the vertices ``v`` (any shape; of the mesh, or new)."""
+    v = np.asarray(v, np.int64)
+    base, extra = state["base"], state["extra"]
+    new = v >= len(base)
+    out = base[np.where(new, 0, v)]
+    out[new] = extra[v[new] - len(base)]
+    return out
