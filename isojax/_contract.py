@@ -332,11 +332,19 @@ def _ring(a, F, falive, vhead, vf, vn, stamp, sq):
 
 @numba.njit(cache=True)
 def _faces_of(a, F, falive, vhead, vf, vn):
-    out = []
+    """The live faces of vertex ``a``, in its list's order (an array)."""
+    n = 0
+    j = vhead[a]
+    while j >= 0:
+        n += falive[vf[j]]
+        j = vn[j]
+    out = np.empty(n, np.int64)
+    n = 0
     j = vhead[a]
     while j >= 0:
         if falive[vf[j]]:
-            out.append(vf[j])
+            out[n] = vf[j]
+            n += 1
         j = vn[j]
     return out
 
