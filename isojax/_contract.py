@@ -117,6 +117,13 @@ def _grid_add(fi, F, P, grid):
 
 
 @numba.njit(cache=True)
+def _grid_drop(fi, grid):
+    """Face ``fi`` is dead: its grid nodes become stale."""
+    fver = grid[7]
+    fver[fi] += 1
+
+
+@numba.njit(cache=True)
 def _new_grid(F, P, lo, g, dims):
     """The grid of :func:`_grid_add` holding every face of ``F``."""
     nf = F.shape[0]
@@ -473,7 +480,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                 for fi in fl:
                     if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
                         falive[fi] = False
-                        grid[7][fi] += 1  # its grid nodes are stale
+                        _grid_drop(fi, grid)
                     else:
                         for c in range(3):
                             if F[fi, c] == a:
