@@ -29,7 +29,8 @@ same samples with the surface's topology instead:
    the sorted angle list, so flipping ends), the new pair is flat (normals within 30
    degrees; the old pair may fold, as a sliver's normal does) and turned as the old one,
    the new edge is not an edge already (flips keep the topology) and the embedding is
-   kept. Then the extras are tried once more against every neighbour, and flipped again.
+   kept. Then the extras are tried once more against every neighbour in their region, and
+   flipped again.
    A seed left without a vertex splits the nearest face that takes it without a crossing
    (:func:`_split_in`), and the mesh is flipped once more.
 5. **The certificate.** Every pair of faces whose boxes meet is tested
@@ -425,8 +426,9 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
             a = order[it]
             if isroot[a] or not valive[a] or frozen[a] or ncomp[comp[a]] <= 4:
                 continue
-            # targets: the Dijkstra parent's representative; then (phase 1) every neighbour,
-            # those of the same region first
+            # targets: the Dijkstra parent's representative; then (phase 1) every neighbour in
+            # the same region (those of other regions too: 25-30 % fewer extras on the CT
+            # scans, but TetGen then refuses headsq's mesh at r = 0.02; docs/design.md §7)
             sq += 1
             tl = []
             if phase == 0:
@@ -435,10 +437,9 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                     t = par[t]
                 tl.append(t)
             else:
-                for same in (True, False):
-                    for b in _ring(a, F, falive, vhead, vf, vn, stamp, sq):
-                        if b != a and (lab[b] == lab[a]) == same:
-                            tl.append(b)
+                for b in _ring(a, F, falive, vhead, vf, vn, stamp, sq):
+                    if b != a and lab[b] == lab[a]:
+                        tl.append(b)
             for t in tl:
                 if frozen[t]:
                     continue
