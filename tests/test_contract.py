@@ -171,8 +171,9 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
 
 def test_ct_bunny_default_mesh_has_the_exact_components():
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
-    is certified: closed, embedded, every sample used, of the exact topology; the repaired
-    restricted Delaunay mesh (negative control) loses hundreds of components."""
+    is certified: closed, embedded, every sample used, of the exact topology, and TetGen
+    (``-pM``) fills it; the repaired restricted Delaunay mesh (negative control) loses
+    hundreds of components."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
     if not path.exists():
@@ -191,6 +192,11 @@ def test_ct_bunny_default_mesh_has_the_exact_components():
     assert md["isolated_vertices"] == 0 and md["unplaced"] == 0 and md["certified"]
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
+    # TetGen with each triangle its own facet (-pM); its default -p merges triangles within
+    # 0.1 degrees of coplanar into facets and fails to recover them here (docs/design.md §7)
+    tetgen = pytest.importorskip("tetgen")
+    tg = tetgen.TetGen(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    assert len(tg.tetrahedralize(nomergefacet=True)[1]) > len(mesh.faces)
 
 
 def _sphere_and_blob():
