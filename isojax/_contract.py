@@ -141,13 +141,7 @@ def _compact(grid):
     """The grid with each cell's live nodes stored together, in their order (the walks of
     :func:`_clear` then read memory in sequence); stale and dead nodes dropped."""
     lo, g, dims, head, nface, nnext, nver, fver, fbox, used = grid
-    n = 0
-    for c in range(head.shape[0]):
-        s = head[c]
-        while s >= 0:
-            n += nver[s] == fver[nface[s]]
-            s = nnext[s]
-    m = max(2 * n, 1024)
+    m = nface.shape[0]  # room for every node, live or not
     face, nxt, ver = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
     u = 0
     for c in range(head.shape[0]):
