@@ -204,13 +204,14 @@ def _grid_build(tri, lo, g, dims):
 
 
 @numba.njit(cache=True, parallel=True)
-def _crossing_faces(P, F, start, items, lo, g, dims, scale):
-    """(F,) bool: the face crosses another (the exact test of :func:`_tri_cross`), by a
-    grid of the faces' boxes (CSR ``start``, ``items``, from :func:`_grid_build`)."""
-    nf = F.shape[0]
-    out = np.zeros(nf, np.bool_)
+def _crossing_faces(P, F, which, start, items, lo, g, dims, scale):
+    """(F,) bool: the face (of those in ``which``) crosses another (the exact test of
+    :func:`_tri_cross`), by a grid of the faces' boxes (CSR ``start``, ``items``, from
+    :func:`_grid_build`)."""
+    out = np.zeros(F.shape[0], np.bool_)
     tol = scale * 1e-7
-    for f in numba.prange(nf):
+    for j in numba.prange(which.shape[0]):
+        f = which[j]
         b = np.empty(6, np.int64)
         for a in range(3):
             mn = min(P[F[f, 0], a], P[F[f, 1], a], P[F[f, 2], a])
@@ -232,12 +233,13 @@ def _crossing_faces(P, F, start, items, lo, g, dims, scale):
     return out
 
 
-def crossing_faces(P, F) -> np.ndarray:
+def crossing_faces(P, F, which=None) -> np.ndarray:
     """(F,) bool: the face crosses another face of the mesh (P, F) other than at shared
     vertices (or folds onto a neighbour): an exact test of every pair of faces whose boxes
-    meet."""
+    meet. With ``which`` (face indices), only those faces are tested (the others: False)."""
     P = np.asarray(P, np.float64)
     F = np.asarray(F, np.int64)
+    which = np.arange(len(F)) if which is None else np.asarray(which, np.int64)
     if len(F) == 0:
         return np.zeros(0, bool)
     tri = P[F]
@@ -247,4 +249,4 @@ def crossing_faces(P, F) -> np.ndarray:
     g = max(2.0 * size, float(np.cbrt(np.prod(ext) / (4.0 * len(F)))), 1e-300)
     dims = (np.floor(ext / g) + 1).astype(np.int64)
     start, items = _grid_build(tri, lo, g, dims)
-    return _crossing_faces(P, F, start, items, lo, g, dims, float(np.linalg.norm(ext)))
+    return _crossing_faces(P, F, which, start, items, lo, g, dims, float(np.linalg.norm(ext)))

@@ -62,7 +62,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from . import _frame, _manifold, _repair
+from . import _facetmerge, _frame, _manifold, _repair
 from . import _kernels as K
 from . import _refine as _R
 from ._contract import contract, prepare
@@ -299,7 +299,11 @@ def restricted_delaunay(
         ``inserted`` (its extra vertices, after the samples), ``unplaced`` (samples in no
         triangle), ``embedded`` (no face crosses another, by an exact test of the whole
         mesh) and ``certified`` (closed, manifold, embedded, every sample used, and the
-        reference's topology, with no unembedded tunnel).
+        reference's topology, with no unembedded tunnel); ``facet_splits`` (vertices added,
+        after those, on edges that TetGen's facet merging would flip into a repeated edge or a
+        crossing: :mod:`isojax._facetmerge`, which flips or splits every edge TetGen may
+        re-triangulate until it is locally Delaunay) and ``facet_flips_left`` (such edges
+        left, 0 on every input tried).
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
@@ -364,6 +368,13 @@ def restricted_delaunay(
     if report is not None and report.get("method") == "contracted marching cubes":
         xs = pts[faces].mean(axis=1)
         repaired = np.ones(len(faces), bool)
+    if exact:
+        # split the edges TetGen's facet merging would flip into a repeated edge or a crossing
+        m = len(pts)
+        pts, faces, parent, same, left = _facetmerge.guard(pts, faces)
+        xs = np.where(same[:, None], xs[parent], pts[faces].mean(axis=1))
+        repaired = repaired[parent] | ~same
+        report.update(facet_splits=len(pts) - m, facet_flips_left=left)
 
     mesh = trimesh.Trimesh(vertices=pts, faces=faces, process=False)
     mesh.metadata.update(_topology(faces, pts.shape[0], pts, near_box))

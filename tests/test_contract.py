@@ -172,7 +172,7 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
 def test_ct_bunny_default_mesh_has_the_exact_components():
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
     is certified: closed, embedded, every sample used, of the exact topology, and TetGen
-    (``-pM``) fills it; the repaired restricted Delaunay mesh (negative control) loses
+    (``-p``, and ``-pqM``) fills it; the repaired restricted Delaunay mesh (negative control) loses
     hundreds of components."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
@@ -192,11 +192,14 @@ def test_ct_bunny_default_mesh_has_the_exact_components():
     assert md["isolated_vertices"] == 0 and md["unplaced"] == 0 and md["certified"]
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
-    # TetGen with each triangle its own facet (-pM); its default -p merges triangles within
-    # 0.1 degrees of coplanar into facets and fails to recover them here (docs/design.md §7)
+    # TetGen's facet merging and boundary recovery (-p) fill it: the edges its merging would
+    # flip wrongly are flipped or split first (isojax._facetmerge; test_facetmerge.py has the
+    # negative control). Its quality refinement (-q) stops in insertpoint here, not with -pqM.
+    assert md["facet_splits"] > 0 and md["facet_flips_left"] == 0
     tetgen = pytest.importorskip("tetgen")
-    tg = tetgen.TetGen(np.asarray(mesh.vertices), np.asarray(mesh.faces))
-    assert len(tg.tetrahedralize(nomergefacet=True)[1]) > len(mesh.faces)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    assert len(tetgen.TetGen(v, f).tetrahedralize(quality=False)[1]) > len(f)
+    assert len(tetgen.TetGen(v, f).tetrahedralize(nomergefacet=True)[1]) > len(f)
 
 
 def _sphere_and_blob():
