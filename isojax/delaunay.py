@@ -299,11 +299,11 @@ def restricted_delaunay(
         ``inserted`` (its extra vertices, after the samples), ``unplaced`` (samples in no
         triangle), ``embedded`` (no face crosses another, by an exact test of the whole
         mesh) and ``certified`` (closed, manifold, embedded, every sample used, and the
-        reference's topology, with no unembedded tunnel); ``facet_splits`` (vertices added,
-        after those, on edges that TetGen's facet merging would flip into a repeated edge or a
-        crossing: :mod:`isojax._facetmerge`, which flips or splits every edge TetGen may
-        re-triangulate until it is locally Delaunay) and ``facet_flips_left`` (such edges
-        left, 0 on every input tried).
+        reference's topology, with no unembedded tunnel). Every edge that TetGen's facet
+        merging may re-triangulate is then made locally Delaunay, by a flip that keeps the
+        mesh embedded or else a split (:mod:`isojax._facetmerge`; the faces changed are
+        ``repaired``): ``facet_splits`` counts the vertices this adds, after the others, and
+        ``facet_flips_left`` the edges left (0 on every input tried).
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
@@ -369,7 +369,8 @@ def restricted_delaunay(
         xs = pts[faces].mean(axis=1)
         repaired = np.ones(len(faces), bool)
     if exact:
-        # split the edges TetGen's facet merging would flip into a repeated edge or a crossing
+        # leave TetGen's facet merging nothing to flip (it flips into repeated edges and
+        # crossings): each edge it may re-triangulate made locally Delaunay, by a flip or a split
         m = len(pts)
         pts, faces, parent, same, left = _facetmerge.guard(pts, faces)
         xs = np.where(same[:, None], xs[parent], pts[faces].mean(axis=1))
