@@ -422,7 +422,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
                 continue
             # targets: the Dijkstra parent's representative; then (phase 1) every neighbour in
             # the same region (those of other regions too: 25-30 % fewer extras on the CT
-            # scans, but TetGen then refuses headsq's mesh at r = 0.02; docs/design.md §7)
+            # scans, but TetGen's -pq then fails on the bunny and the pelvis; docs/design.md §7)
             sq += 1
             tl = []
             if phase == 0:
