@@ -11,11 +11,19 @@ in ``recoversubfaces`` ("Internal TetGen error"). An edge of two triangles is di
    that are both still edges: the flatter of the two goes if it is within 5.1 degrees of flat
    (``facet_separate_ang_tol`` - 5), triangles in their order, one edge per triangle.
 
+A facet merged by rule 2 is up to 5.1 degrees from plane, and TetGen's quality refinement
+(``-q``) puts points into it and flips inside it as if it were plane: in slabs thinner than a
+voxel it stops in ``insertpoint`` or ``repair_tet``. So :func:`guard` first splits every triangle
+with a corner where rule 2 may act (below 15 degrees, between two edges rule 1 keeps, the flatter
+within 5.1 degrees of flat) at its incentre into three (:func:`_split3`): their new edges lie in
+the triangle's plane, so rule 1 dissolves them and no corner of the three is between two kept
+edges. The triangle's neighbours keep their corners, so one round removes every such corner.
+
 A dissolved edge is flipped where it is not locally Delaunay (its two opposite angles sum past
 180 degrees), and the flips go on over the dissolved edges and the new ones, in an order that
 decides the result on a facet that is not plane. :func:`guard` leaves those flips nothing to do:
 every edge that the two rules may dissolve, in whatever order TetGen meets them, is made
-locally Delaunay first,
+locally Delaunay,
 
 - by a flip, where the new edge is not an edge already and neither new triangle crosses or
   folds onto a face (the exact test of :mod:`isojax._embed`): the pair is within 5.1 degrees
@@ -23,9 +31,9 @@ locally Delaunay first,
 - else by a split at the feet of its two opposite vertices (one point where they are close;
   kept within the middle 70 % of the edge): each part then faces its opposite vertices at
   angles below 90 degrees, so it is locally Delaunay. The surface stays the same point set
-  (the new vertices lie on the old edge).
+  (the new vertices lie on the old edge, or inside a split triangle).
 
-Flips and splits change other corners, so this repeats until no such edge is left (16 rounds
+Flips and splits change other corners, so this repeats until nothing is left to do (16 rounds
 at most, ``left`` counts what remains).
 """
 
@@ -63,12 +71,15 @@ def _normals(P, F):
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def _dissolvable(P, F, eid, h0, h1) -> np.ndarray:
-    """(E,) bool: the edges TetGen's two rules may dissolve (module docstring), whatever the
-    order in which it meets them: rule 2 dissolves at most the flatter edge of a sharp corner."""
+def _rules(P, F, eid, h0, h1):
+    """(gone, ridge): ``gone`` (E,) bool, the edges TetGen's two rules may dissolve (module
+    docstring), whatever the order in which it meets them (rule 2 dissolves at most the flatter
+    edge of a sharp corner); ``ridge`` the triangles with a corner where rule 2 may dissolve one:
+    its two edges both kept by rule 1, the flatter within 5.1 degrees of flat."""
     N = _normals(P, F)
-    dot = np.einsum("ij,ij->i", N[h0 // 3], N[h1 // 3])  # NaN (degenerate face): neither rule
-    gone = dot > _FLAT
+    dot = np.einsum("ij,ij->i", N[h0 // 3], N[h1 // 3])  # NaN (degenerate face): never flat
+    flat = dot > _FLAT
+    gone = flat.copy()
     # corner at F[f, k + 1], between half-edges 3 f + k and 3 f + k + 1
     u = P[F] - P[F[:, [1, 2, 0]]]  # u[f, k] = F[f, k] - F[f, k + 1]
     w = P[F[:, [2, 0, 1]]] - P[F[:, [1, 2, 0]]]  # F[f, k + 2] - F[f, k + 1]
@@ -76,11 +87,30 @@ def _dissolvable(P, F, eid, h0, h1) -> np.ndarray:
         c = np.einsum("fkd,fkd->fk", u, w) / (np.linalg.norm(u, axis=2) * np.linalg.norm(w, axis=2))
     e1 = eid.reshape(-1, 3)
     e2 = e1[:, [1, 2, 0]]
-    sharp = (c > _SMALL) & (e1 >= 0) & (e2 >= 0)
-    d1, d2 = dot[e1[sharp]], dot[e2[sharp]]
-    pick = np.where(d1 >= d2, e1[sharp], e2[sharp])
-    gone[pick[np.maximum(d1, d2) > _RIDGE]] = True
-    return gone
+    d = np.nan_to_num(dot, nan=-2.0)
+    d1, d2 = d[e1], d[e2]
+    corner = (c > _SMALL) & (e1 >= 0) & (e2 >= 0) & (np.maximum(d1, d2) > _RIDGE)
+    gone[np.where(d1 >= d2, e1, e2)[corner]] = True
+    ridge = (corner & ~flat[e1] & ~flat[e2]).any(axis=1)
+    return gone, np.flatnonzero(ridge)
+
+
+def _split3(P, F, tri):
+    """Split each triangle ``tri`` at its incentre into three: (P, F, parent). The new edges lie
+    in the triangle's plane (rule 1 dissolves them), so no corner of the three is between two
+    edges that TetGen keeps, and each new edge faces angles of half the triangle's, summing to
+    less than 90 degrees: locally Delaunay."""
+    x, y, z = F[tri, 0], F[tri, 1], F[tri, 2]
+    lx = np.linalg.norm(P[y] - P[z], axis=1, keepdims=True)
+    ly = np.linalg.norm(P[z] - P[x], axis=1, keepdims=True)
+    lz = np.linalg.norm(P[x] - P[y], axis=1, keepdims=True)
+    m = (lx * P[x] + ly * P[y] + lz * P[z]) / (lx + ly + lz)
+    c = len(P) + np.arange(len(tri))
+    keep = np.ones(len(F), bool)
+    keep[tri] = False
+    new = np.concatenate([np.stack(e, axis=1) for e in ((x, y, c), (y, z, c), (z, x, c))])
+    parent = np.concatenate([np.flatnonzero(keep), np.tile(tri, 3)])
+    return np.concatenate([P, m]), np.concatenate([F[keep], new]), parent
 
 
 def _angle(P, p, x, y):
@@ -178,18 +208,25 @@ def _split(P, F, h0, h1, edges):
 def guard(P, F):
     """(P, F, parent, same, left): the mesh (P, F) with every edge that TetGen's facet merging
     may flip made locally Delaunay, by a flip where that keeps the mesh embedded and else by a
-    split (module docstring), so that TetGen's flips find nothing to do. ``parent`` maps each
+    split, and every triangle where its second rule would merge a warped facet split in three
+    (module docstring), so that TetGen's flips find nothing to do. ``parent`` maps each
     face to the input face it lies in or replaces, ``same`` says it is that face unchanged, and
-    ``left`` counts the edges still to do after the last round (0: none)."""
+    ``left`` counts the edges and triangles still to do after the last round (0: none)."""
     P = np.asarray(P, np.float64)
     F = np.asarray(F, np.int64)
     parent, same = np.arange(len(F)), np.ones(len(F), bool)
     for rnd in range(_ROUNDS + 1):
         eid, h0, h1, every = _table(F, len(P))
-        may = np.flatnonzero(_dissolvable(P, F, eid, h0, h1))
+        may, ridge = _rules(P, F, eid, h0, h1)
+        may = np.flatnonzero(may)
         todo = may[~_delaunay(P, F, h0[may], h1[may])]
-        if len(todo) == 0 or rnd == _ROUNDS:
+        if (len(todo) == 0 and len(ridge) == 0) or rnd == _ROUNDS:
             break
+        if len(ridge):  # first, as the flips might be of rule 2's edges
+            P, F, up = _split3(P, F, ridge)
+            parent, same = parent[up], same[up]
+            same[len(F) - 3 * len(ridge) :] = False
+            continue
         F2, illegal = _flip(P, F, h0, h1, every, todo)
         same &= (F2 == F).all(axis=1)
         F = F2
@@ -197,4 +234,4 @@ def guard(P, F):
             P, F, up = _split(P, F, h0, h1, illegal)
             cut = np.bincount(up, minlength=len(parent))[up] > 1
             parent, same = parent[up], same[up] & ~cut
-    return P, F, parent, same, len(todo)
+    return P, F, parent, same, len(todo) + len(ridge)

@@ -301,9 +301,10 @@ def restricted_delaunay(
         mesh) and ``certified`` (closed, manifold, embedded, every sample used, and the
         reference's topology, with no unembedded tunnel). Every edge that TetGen's facet
         merging may re-triangulate is then made locally Delaunay, by a flip that keeps the
-        mesh embedded or else a split (:mod:`isojax._facetmerge`; the faces changed are
+        mesh embedded or else a split, and each triangle where it would merge a facet far from
+        plane is split in three (:mod:`isojax._facetmerge`; the faces changed are
         ``repaired``): ``facet_splits`` counts the vertices this adds, after the others, and
-        ``facet_flips_left`` the edges left (0 on every input tried).
+        ``facet_flips_left`` what is left (0 on every input tried).
 
     >>> import jax, isojax
     >>> surf = isojax.isosurface(isojax.examples.sphere(32), 0.0)
@@ -370,7 +371,8 @@ def restricted_delaunay(
         repaired = np.ones(len(faces), bool)
     if exact:
         # leave TetGen's facet merging nothing to flip (it flips into repeated edges and
-        # crossings): each edge it may re-triangulate made locally Delaunay, by a flip or a split
+        # crossings) and no warped facet to refine: each edge it may re-triangulate made locally
+        # Delaunay, by a flip or a split, and the triangles at its sharp corners split in three
         m = len(pts)
         pts, faces, parent, same, left = _facetmerge.guard(pts, faces)
         xs = np.where(same[:, None], xs[parent], pts[faces].mean(axis=1))

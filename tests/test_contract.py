@@ -16,9 +16,11 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
+from test_facetmerge import tetgen_accepts
 from test_refine import DATA, headsq_closed, random_field, topology
 
 import isojax
+from isojax import _facetmerge
 from isojax._contract import _reflip, contract
 from isojax._embed import crossing_faces
 
@@ -169,11 +171,11 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
         assert np.array_equal(F, before)
 
 
-def test_ct_bunny_default_mesh_has_the_exact_components():
+def test_ct_bunny_default_mesh_has_the_exact_components(tmp_path, monkeypatch):
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
-    is certified: closed, embedded, every sample used, of the exact topology, and TetGen
-    (``-p``, and ``-pqM``) fills it; the repaired restricted Delaunay mesh (negative control) loses
-    hundreds of components."""
+    is certified: closed, embedded, every sample used, of the exact topology, and TetGen's default
+    (``-pq``) fills it; the repaired restricted Delaunay mesh (negative control) loses hundreds of
+    components."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
     if not path.exists():
@@ -192,14 +194,16 @@ def test_ct_bunny_default_mesh_has_the_exact_components():
     assert md["isolated_vertices"] == 0 and md["unplaced"] == 0 and md["certified"]
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
-    # TetGen's facet merging and boundary recovery (-p) fill it: the edges its merging would
-    # flip wrongly are flipped or split first (isojax._facetmerge; test_facetmerge.py has the
-    # negative control). Its quality refinement (-q) stops in insertpoint here, not with -pqM.
+    # TetGen's default (-pq) fills it: the edges its facet merging would flip wrongly are
+    # flipped or split first, and the triangles where its second rule would merge a warped
+    # facet are split (isojax._facetmerge). Negative control: a guard blind to that rule (no
+    # corner counts as sharp) gives a mesh whose quality refinement TetGen cannot finish.
     assert md["facet_splits"] > 0 and md["facet_flips_left"] == 0
-    tetgen = pytest.importorskip("tetgen")
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    assert len(tetgen.TetGen(v, f).tetrahedralize(quality=False)[1]) > len(f)
-    assert len(tetgen.TetGen(v, f).tetrahedralize(nomergefacet=True)[1]) > len(f)
+    assert tetgen_accepts(tmp_path, mesh.vertices, mesh.faces)
+    monkeypatch.setattr(_facetmerge, "_SMALL", 1.0)
+    blind = isojax.restricted_delaunay(pd, surf)
+    assert blind.metadata["certified"] and len(blind.vertices) < len(mesh.vertices)
+    assert not tetgen_accepts(tmp_path, blind.vertices, blind.faces)
 
 
 def _sphere_and_blob():

@@ -12,11 +12,12 @@ import sys
 
 import numpy as np
 import pytest
+import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from isojax._embed import crossing_faces
-from isojax._facetmerge import _delaunay, _dissolvable, _table, guard
+from isojax._facetmerge import _delaunay, _rules, _table, guard
 
 _TETGEN = """
 import sys, numpy as np, tetgen
@@ -25,7 +26,7 @@ tetgen.TetGen(d["V"], d["F"]).tetrahedralize()
 """
 
 
-def _tetgen_accepts(tmp_path, P, F) -> bool:
+def tetgen_accepts(tmp_path, P, F) -> bool:
     pytest.importorskip("tetgen")
     path = tmp_path / "mesh.npz"
     np.savez(path, V=np.asarray(P, np.float64), F=np.asarray(F, np.int64))
@@ -52,13 +53,13 @@ def _euler(F, nv):
 
 def _to_do(P, F):
     eid, h0, h1, _ = _table(F, len(P))
-    may = _dissolvable(P, F, eid, h0, h1)
-    return int((may & ~_delaunay(P, F, h0, h1)).sum())
+    may, ridge = _rules(P, F, eid, h0, h1)
+    return int((may & ~_delaunay(P, F, h0, h1)).sum()) + len(ridge)
 
 
 def _check_guarded(P0, F0, P, F, parent, same, left):
     """Closed, the same topology, embedded, nothing left for TetGen to flip; every new vertex
-    on an input edge and every unchanged face its parent."""
+    on an input face and every unchanged face its parent."""
     assert left == 0 and _to_do(P, F) == 0
     assert np.array_equal(P[: len(P0)], P0)
     assert _euler(F, len(P)) == _euler(F0, len(P0))
@@ -67,25 +68,38 @@ def _check_guarded(P0, F0, P, F, parent, same, left):
     assert (count == 2).all()  # closed, manifold
     assert not crossing_faces(P, F).any()
     assert np.array_equal(F[same], F0[parent[same]])
-    e0 = np.concatenate([F0[:, [0, 1]], F0[:, [1, 2]], F0[:, [2, 0]]])
-    for v in P[len(P0) :]:  # on an input edge
-        a, b = P0[e0[:, 0]], P0[e0[:, 1]]
-        t = np.einsum("ij,ij->i", v - a, b - a) / np.einsum("ij,ij->i", b - a, b - a)
-        off = np.linalg.norm(a + t[:, None] * (b - a) - v, axis=1)
-        assert ((t > 0) & (t < 1) & (off < 1e-12)).any()
+    # each new vertex on the input surface (an edge's split, or a ridge triangle's incentre),
+    # or on a flipped pair (within 5.1 degrees of flat: it moves by under 5 % of an edge)
+    new = P[len(P0) :]
+    if len(new):
+        tri = P0[F0]
+        near = trimesh.triangles.closest_point(
+            np.repeat(tri, len(new), axis=0), np.tile(new, (len(F0), 1))
+        )
+        dist = (
+            np.linalg.norm(near - np.tile(new, (len(F0), 1)), axis=1)
+            .reshape(len(F0), -1)
+            .min(axis=0)
+        )
+        edge = np.linalg.norm(tri - tri[:, [1, 2, 0]], axis=2).max()
+        assert (dist < 0.05 * edge).all()
 
 
 def test_a_thin_tetrahedron_tetgen_refuses_is_split(tmp_path):
     """A tetrahedron 0.001 thick: TetGen dissolves its long edge (a 11 degree corner beside a
-    flat edge), flips it onto the edge p q that exists already, and fails. The guard splits the
-    long edge at the feet of p and q (one point: they face each other), and TetGen fills it."""
+    flat edge: rule 2), flips it onto the edge p q that exists already, and fails. The guard
+    splits the two triangles with that corner at their incentres (then no corner is between two
+    edges TetGen keeps, and the long edge stays), and TetGen fills it."""
     P0, F0 = _thin_tetrahedron(0.001, 0.2)
-    assert _to_do(P0, F0) == 1
+    eid, h0, h1, _ = _table(F0, len(P0))
+    may, ridge = _rules(P0, F0, eid, h0, h1)
+    assert may.sum() == 1 and not _delaunay(P0, F0, h0[may], h1[may]).any()
+    assert sorted(ridge) == [0, 1]  # the two triangles on the long edge
     P, F, parent, same, left = guard(P0, F0)
     _check_guarded(P0, F0, P, F, parent, same, left)
-    assert len(P) == 5 and np.allclose(P[4], [0, 0, 0])
-    assert not _tetgen_accepts(tmp_path, P0, F0)  # negative control
-    assert _tetgen_accepts(tmp_path, P, F)
+    assert len(P) == 6 and (np.sort(F, axis=1) == [0, 1, 2]).all(axis=1).sum() == 0
+    assert not tetgen_accepts(tmp_path, P0, F0)  # negative control
+    assert tetgen_accepts(tmp_path, P, F)
 
 
 @settings(max_examples=12, deadline=None)
