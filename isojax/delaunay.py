@@ -298,7 +298,7 @@ def restricted_delaunay(
         interpolant's, usually 0), ``components``, and for a contracted mesh
         ``inserted`` (its extra vertices, after the samples), ``unplaced`` (samples in no
         triangle), ``embedded`` (no face crosses another, by an exact test of the whole
-        mesh) and ``certified`` (closed, manifold, embedded, every sample used, and the
+        mesh) and ``certified`` (closed, manifold, embedded, every vertex used, and the
         reference's topology, with no unembedded tunnel). Every edge that TetGen's facet
         merging may re-triangulate is then made locally Delaunay, by a flip that keeps the
         mesh embedded or else a split, and each triangle where it would merge a facet far from
@@ -459,7 +459,7 @@ def _contracted(pts, mc, ref, near_box, prep):
     comps = _components(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), len(v), np.unique(f))
     certified = bool(
         info["embedded"] and info["unplaced"] == 0 and ref["unembedded_tunnels"] == 0
-        and top["boundary_edges"] == 0
+        and top["boundary_edges"] == 0 and top["isolated_vertices"] == 0
         and top["non_manifold_edges"] == 0 and top["euler"] == ref["euler"]
         and comps == ref["components"]
     )  # fmt: skip

@@ -360,6 +360,7 @@ def test_pelvis_marching_cubes_has_the_exact_topology(monkeypatch):
     assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
     assert mc.is_watertight and mc.is_winding_consistent
     assert not crossing_faces(mc.vertices, mc.faces).any()
+    assert np.unique(np.asarray(mc.faces)).size == len(mc.vertices)  # no vertex left unused
     with monkeypatch.context() as m:
         m.setattr(_mc33, "refine_cubes", _no_finer_cubes)
         coarse = isojax.marching_cubes(surf, refine=1, inside="above")
