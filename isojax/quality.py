@@ -243,11 +243,9 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
             lambda f8, k: _submesh(f8, k, c, tol, direction),
             edge_vertex,
         )
-    used = np.zeros(len(positions), bool)
-    used[faces] = True
+    used = np.bincount(faces.ravel(), minlength=len(positions)) > 0
     if not used.all():  # a vertex of faces a finer cube replaced (the pelvis at 200.3: one)
-        faces = (np.cumsum(used) - 1)[faces]
-        positions = positions[used]
+        positions, faces = positions[used], (np.cumsum(used) - 1)[faces]
     vertices = o + positions * hf
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
     mesh.metadata["unembedded_tunnels"] = left  # cubes left as skimage made them (_mc33)
