@@ -173,9 +173,9 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
 
 def test_ct_bunny_default_mesh_has_the_exact_components(tmp_path, monkeypatch):
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
-    is certified: closed, embedded, every sample used, of the exact topology, and TetGen's default
-    (``-pq``) fills it; the repaired restricted Delaunay mesh (negative control) loses hundreds of
-    components."""
+    is certified: closed, embedded, every sample used, of the exact topology, and TetGen fills it
+    (``-p``, ``-pqY`` and ``-pq``); the repaired restricted Delaunay mesh (negative control) loses
+    hundreds of components."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
     if not path.exists():
@@ -194,12 +194,14 @@ def test_ct_bunny_default_mesh_has_the_exact_components(tmp_path, monkeypatch):
     assert md["isolated_vertices"] == 0 and md["unplaced"] == 0 and md["certified"]
     rdt = isojax.restricted_delaunay(pd, surf, exact=False)
     assert topology(np.asarray(rdt.faces), len(rdt.vertices))[0] < exact[0] - 100
-    # TetGen's default (-pq) fills it: the edges its facet merging would flip wrongly are
-    # flipped or split first, and the triangles where its second rule would merge a warped
-    # facet are split (isojax._facetmerge). Negative control: a guard blind to that rule (no
-    # corner counts as sharp) gives a mesh whose quality refinement TetGen cannot finish.
+    # TetGen fills it keeping its surface as it is (-p, and -pqY, the way to a quality volume
+    # mesh of a CT scan; its default -pq splits the surface and fails on some such meshes): the
+    # edges its facet merging would flip wrongly are flipped or split first, and the triangles
+    # where its second rule would merge a warped facet are split (isojax._facetmerge).
+    # Negative control: a guard blind to that rule (no corner counts as sharp).
     assert md["facet_splits"] > 0 and md["facet_flips_left"] == 0
-    assert tetgen_accepts(tmp_path, mesh.vertices, mesh.faces)
+    for options in ({"quality": False}, {"nobisect": True}, {}):
+        assert tetgen_accepts(tmp_path, mesh.vertices, mesh.faces, **options), options
     monkeypatch.setattr(_facetmerge, "_SMALL", 1.0)
     blind = isojax.restricted_delaunay(pd, surf)
     assert blind.metadata["certified"] and len(blind.vertices) < len(mesh.vertices)

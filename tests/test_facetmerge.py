@@ -7,6 +7,7 @@ Negative control: the same meshes without the guard, which TetGen refuses.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -20,18 +21,20 @@ from isojax._embed import crossing_faces
 from isojax._facetmerge import _delaunay, _rules, _table, guard
 
 _TETGEN = """
-import sys, numpy as np, tetgen
+import json, sys, numpy as np, tetgen
 d = np.load(sys.argv[1])
-tetgen.TetGen(d["V"], d["F"]).tetrahedralize()
+tetgen.TetGen(d["V"], d["F"]).tetrahedralize(**json.loads(sys.argv[2]))
 """
 
 
-def tetgen_accepts(tmp_path, P, F) -> bool:
+def tetgen_accepts(tmp_path, P, F, **options) -> bool:
+    """TetGen's ``tetrahedralize(**options)`` (default: ``-pq``) fills the mesh, in a subprocess
+    (it can crash)."""
     pytest.importorskip("tetgen")
     path = tmp_path / "mesh.npz"
     np.savez(path, V=np.asarray(P, np.float64), F=np.asarray(F, np.int64))
-    run = subprocess.run([sys.executable, "-c", _TETGEN, str(path)], capture_output=True)
-    return run.returncode == 0
+    cmd = [sys.executable, "-c", _TETGEN, str(path), json.dumps(options)]
+    return subprocess.run(cmd, capture_output=True).returncode == 0
 
 
 def _thin_tetrahedron(eps, half_width):
