@@ -222,7 +222,7 @@ def guard(P, F):
         todo = may[~_delaunay(P, F, h0[may], h1[may])]
         if (len(todo) == 0 and len(ridge) == 0) or rnd == _ROUNDS:
             break
-        if len(ridge):  # first, as the flips might be of rule 2's edges
+        if len(ridge):  # first: rule 2's edges are then kept, and need no flip
             P, F, up = _split3(P, F, ridge)
             parent, same = parent[up], same[up]
             same[len(F) - 3 * len(ridge) :] = False

@@ -1,4 +1,5 @@
-"""Edges TetGen's facet merging would flip are made locally Delaunay first (isojax._facetmerge).
+"""What TetGen's facet merging would flip, or merge into a warped facet, is dealt with first
+(isojax._facetmerge).
 
 Oracles: TetGen itself (its default ``tetrahedralize()``, ``-pq``, in a subprocess, since it
 may crash), the exact crossing test of :mod:`isojax._embed`, and the mesh's own topology.
@@ -100,7 +101,7 @@ def test_a_thin_tetrahedron_tetgen_refuses_is_split(tmp_path):
     assert sorted(ridge) == [0, 1]  # the two triangles on the long edge
     P, F, parent, same, left = guard(P0, F0)
     _check_guarded(P0, F0, P, F, parent, same, left)
-    assert len(P) == 6 and (np.sort(F, axis=1) == [0, 1, 2]).all(axis=1).sum() == 0
+    assert len(P) == 6 and sorted(np.unique(parent[~same])) == [0, 1]  # only those two changed
     assert not tetgen_accepts(tmp_path, P0, F0)  # negative control
     assert tetgen_accepts(tmp_path, P, F)
 
