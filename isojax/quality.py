@@ -244,7 +244,7 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
             edge_vertex,
         )
     used = np.bincount(faces.ravel(), minlength=len(positions)) > 0
-    if not used.all():  # a vertex of faces a finer cube replaced (the pelvis at 200.3: one)
+    if not used.all():  # Lewiner's vertex inside a cube meshed again finer (pelvis 200.3: one)
         positions, faces = positions[used], (np.cumsum(used) - 1)[faces]
     vertices = o + positions * hf
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
