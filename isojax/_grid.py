@@ -417,6 +417,41 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
+def _covered_in_blocks(perm, starts, blo, bhi, vals, org, size, keys, head, nxt, pts, rad, o,
+                       inv, lim, r, eps):  # fmt: skip
+    """:func:`_covered` of the voxels, a block of voxels at a time (as
+    :func:`_covered_blocks`): a block that one disk covers drops all its voxels, and
+    the voxels of the others are listed one by one. The same voxels are left, with
+    the same lists."""
+    f = org.shape[0]
+    nb = np.empty((f, _K), np.int64)
+    keep = np.zeros(f, np.bool_)
+    reach = math.sqrt(lim)
+    for b in numba.prange(starts.shape[0] - 1):
+        lo, hi = blo[b], bhi[b]
+        h0, h1, h2 = 0.5 * (hi[0] - lo[0]), 0.5 * (hi[1] - lo[1]), 0.5 * (hi[2] - lo[2])
+        last = _any(keys, head, nxt, pts, rad, o, inv, 0, lo[0] + h0, lo[1] + h1, lo[2] + h2,
+                    h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7), reach, r, 1 - eps,
+                    False)  # fmt: skip
+        if last >= 0:
+            continue  # keep[i] stays False for all its voxels
+        for m in range(starts[b], starts[b + 1]):
+            i = perm[m]
+            g0, g1, g2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
+            q = _list_box(
+                keys, head, nxt, pts, o, inv, lim,
+                org[i, 0] + g0, org[i, 1] + g1, org[i, 2] + g2,
+                g0 * (1 + 1e-7), g1 * (1 + 1e-7), g2 * (1 + 1e-7),
+                nb[i], last,
+            )  # fmt: skip
+            keep[i] = q == -1
+            if q >= 0:
+                last = q
+    idx = np.flatnonzero(keep)
+    return vals[idx], org[idx], size[idx], nb[idx]
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _split(vals, frad, org, size, nb, keys, head, nxt, pts, rad, o, inv, upper, r, eps):
     """Children of every fragment that meet the surface (exact corner test) and no
     disk covers; as :func:`isojax._gapfill.split`, child by child.
@@ -690,9 +725,12 @@ class GridPacking:
 
     def add(self, cand: np.ndarray, crad=None, chunk=None) -> int:
         """Throw darts ``cand`` (k, 3) with radii ``crad`` (default r) in order; return
-        the number accepted. ``chunk`` is ignored (the loop is sequential)."""
+        the number accepted. Into an empty packing the first ``chunk`` darts (if given)
+        go first, so that the prefilter can drop the rest that they reject."""
         cand = np.ascontiguousarray(cand, np.float64).reshape(-1, 3)
         crad = np.full(cand.shape[0], self.r) if crad is None else np.asarray(crad, np.float64)
+        if not self.n and chunk and cand.shape[0] >= chunk + _PREFILTER:
+            return self.add(cand[:chunk], crad[:chunk]) + self.add(cand[chunk:], crad[chunk:])
         if self.n and cand.shape[0] >= _PREFILTER:
             free = _free(
                 cand, crad, *self._state(), self._rad, self.origin, self.inv, self.upper, self.eps
@@ -723,8 +761,14 @@ class GridPacking:
         return Fragments(org, size, vals, None, fr.depth, nb)
 
     def prune_blocks(self, fr: Fragments, blocks) -> Fragments:
-        """:meth:`prune` of the voxels ``fr`` under the adaptive rule, testing the blocks
-        of :func:`voxel_blocks` first (the same fragments are left, fewer tests)."""
+        """:meth:`prune` of the voxels ``fr``, testing the blocks of :func:`voxel_blocks`
+        first (the same fragments are left, with the same lists: fewer tests)."""
+        if fr.rad is None and self.uniform:
+            vals, org, size, nb = _covered_in_blocks(
+                *blocks, fr.vals, fr.org, fr.size, *self._state(), self._rad, self.origin,
+                float(self.inv[0]), self.cover, self.r, self.eps,
+            )  # fmt: skip
+            return Fragments(org, size, vals, None, fr.depth, nb)
         cov = _covered_blocks(
             *blocks, fr.org, fr.size, fr.rad, self.r, *self._state(), self._rad, self.origin,
             self.inv, self.upper, self.eps,
@@ -736,11 +780,12 @@ class GridPacking:
 
         Uniform radii: only the samples :meth:`prune` listed are tried (those
         accepted before it): a child that a later sample covers is kept
-        (conservative, never wrong) and dropped by the next prune. Adaptive radii:
-        every sample within reach.
+        (conservative, never wrong) and dropped by the next prune; fragments no
+        prune has listed (``fr.nb`` None) are split on the corner test alone.
+        Adaptive radii: every sample within reach.
         """
         adaptive = fr.rad is not None
-        nb = fr.nb if not adaptive else np.zeros((fr.n, 1), np.int64)
+        nb = fr.nb if fr.nb is not None and not adaptive else np.full((fr.n, 1), -1, np.int64)
         frad = fr.rad if adaptive else np.zeros((0, 8))
         vals, rad, org, size = _split(
             fr.vals, frad, fr.org, fr.size, nb, *self._state(), self._rad, self.origin,

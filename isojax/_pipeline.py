@@ -58,6 +58,9 @@ class TableRows:
         return K.gather_rows(self.cols, region), region
 
 
+_RESIDENT = 1 << 14  # BoxRows of at least this many (padded) boxes live on the device
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class BoxRows:
     """Face proposals on equal-size trilinear boxes, without a region table.
@@ -72,8 +75,8 @@ class BoxRows:
     are few compiled kernels to load in a fresh process.
     """
 
-    vals: np.ndarray  # (cap, 8) float32 corner values minus the level, padded
-    size: np.ndarray  # (cap, 3) float32
+    vals: np.ndarray | jax.Array  # (cap, 8) float32 corner values minus the level, padded
+    size: np.ndarray | jax.Array  # (cap, 3) float32
     count: np.int32  # the real boxes, the rest is padding
     reject_below: np.uint32  # 2**32 mod count (kernels.lemire_threshold)
     thresholds: np.ndarray  # (2,) float32 chart thresholds
@@ -88,7 +91,11 @@ class BoxRows:
         s = np.ones((cap, 3), np.float32)
         s[:n] = size
         q, _ = chart_choice(size[0])
-        # host arrays: the kernel call moves them (one batch: cheaper than six device_puts)
+        if cap >= _RESIDENT:
+            # once on the device: a kernel call copies host arrays in on every launch
+            # (650 k boxes, 41 launches: 0.5 s against 0.1 s on the CT bunny at r = 0.005)
+            v, s = jax.device_put((v, s))
+        # small ones stay host arrays: the kernel call moves them with the rest
         return cls(
             v,
             s,

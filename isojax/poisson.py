@@ -456,18 +456,21 @@ def _initial_darts(run: _Run, table, cell_of_region, pilot, pilot_rad, expect: f
 
 _MAX_BLOCK = 16  # voxels per block edge at most (the voxel prune's first test)
 _BLOCK_VOXELS = 1 << 16  # fewer voxels: tested one by one (blocks were no faster on headsq)
+_BLOCK_ADAPTIVE = 1.5  # block edge / voxel diagonal <= this many median radii (adaptive)
+_BLOCK_UNIFORM = 1.0  # ... uniform: the block's half-diagonal <= r / 2 (torus r = 0.02: -10 %)
 
 
 def _prune_voxels(run: _Run, fr: Fragments) -> Fragments:
-    """:func:`_prune` of the voxels; adaptive radii on many voxels: blocks of ``b^3``
-    voxels first (a covered block drops all its voxels at once; the same voxels are
-    left), ``b`` the largest power of 2 up to 1.5 median radii of the samples so far
-    over the voxel diagonal (timed best on the CT bunny: b = 4), where that is 2 or
-    more."""
+    """:func:`_prune` of the voxels; on many voxels, blocks of ``b^3`` voxels first (a
+    covered block drops all its voxels at once; the same voxels are left), ``b`` the
+    largest power of 2 up to ``f`` median radii of the samples so far over the voxel
+    diagonal, where that is 2 or more (``f``: :data:`_BLOCK_ADAPTIVE` (timed best on
+    the CT bunny: b = 4) or :data:`_BLOCK_UNIFORM`)."""
     pack = run.pack
-    if fr.rad is None or not isinstance(pack, GridPacking) or fr.n < _BLOCK_VOXELS or not pack.n:
+    if not isinstance(pack, GridPacking) or fr.n < _BLOCK_VOXELS or not pack.n:
         return _prune(run, fr)
-    ratio = 1.5 * float(np.median(pack.radii)) / float(np.sqrt(np.sum(fr.size[0] ** 2)))
+    f = _BLOCK_ADAPTIVE if fr.rad is not None else _BLOCK_UNIFORM
+    ratio = f * float(np.median(pack.radii)) / float(np.sqrt(np.sum(fr.size[0] ** 2)))
     b = min(1 << max(0, math.floor(math.log2(ratio))), _MAX_BLOCK)
     if b < 2:
         return _prune(run, fr)
@@ -491,6 +494,13 @@ def _split_live(run: _Run, fr: Fragments) -> Fragments:
     return _prune(run, split(fr))
 
 
+def _split_bare(run: _Run, fr: Fragments) -> Fragments:
+    """Children that meet the surface (the corner test alone: no covering test)."""
+    if isinstance(run.pack, GridPacking):
+        return run.pack.split(fr)  # fragments no prune has listed
+    return split(fr)
+
+
 def _reprune(run: _Run, fr: Fragments) -> Fragments:
     """:func:`_prune` of children from :func:`_split_live`, where it tried only some
     samples: uniform radii on the grid, whose split tries those :meth:`GridPacking.prune`
@@ -512,10 +522,20 @@ def _gap_fill(run: _Run, weights: str, expect: float):
     # start at the depth where one disk can cover a fragment
     diag = float(np.sqrt(np.sum(host.size[0] ** 2))) if host.index.size else 0.0
     depth0 = max(0, math.ceil(math.log2(max(diag / run.r_w, 1.0))))
-    fr = _prune_voxels(run, fr)
-    while fr.n and fr.depth < depth0:
-        # fresh nearest samples per level: a voxel's are poor ones for its far sub-boxes
-        fr = _reprune(run, _split_live(run, fr))
+    if fr.rad is None:
+        # uniform: no disk covers a fragment wider than 2 r, so split on the corner
+        # test alone to depth0 - 1; there one prune lists the samples with which the
+        # split tests the children at depth0 (the first depth that one disk covers
+        # often), and the darts follow without a second prune
+        while fr.n and fr.depth < depth0 - 1:
+            fr = _split_bare(run, fr)
+        fr = _prune_voxels(run, fr) if fr.depth == 0 else _prune(run, fr)
+        if fr.n and fr.depth < depth0:
+            fr = _split_live(run, fr)
+    else:
+        fr = _prune_voxels(run, fr)  # large disks cover large fragments
+        while fr.n and fr.depth < depth0:
+            fr = _split_live(run, fr)
     history = [fr.n]
     iterations = 0
     max_fragments = max(1 << 22, int(256 * expect))  # bounds host memory: report, don't thrash

@@ -316,15 +316,17 @@ def _grid(r, pts=None, lo=(0, 0, 0), hi=(1, 1, 1)):
     lattice=st.booleans(),
     lam=st.sampled_from([1.0, 2.0, 5.0, 8.0]),
     prefilter=st.booleans(),
+    chunk=st.sampled_from([None, 1, 7, 64]),
 )
-def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam, prefilter):
+def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam, prefilter, chunk):
     """The background grid throws darts exactly as the brute-force sequential loop,
     uniform and under the adaptive rule (radii in [r, lam r], several classes).
 
     ``lattice``: darts on a lattice of spacing r, so that many pairs are at
     distance exactly r (kept: not a conflict) or r (1 +- 1e-12), across cell borders.
     ``prefilter``: the parallel drop of darts that existing samples reject runs on
-    every batch (it runs from 4096 darts otherwise).
+    every batch (it runs from 4096 darts otherwise). ``chunk``: into an empty packing
+    the first ``chunk`` darts go first, then the prefilter drops some of the rest.
     """
     rng = np.random.default_rng(seed)
     r = 0.08
@@ -340,7 +342,8 @@ def test_grid_darts_equal_sequential(seed, n, existing, lattice, lam, prefilter)
     ref = sequential_reference(pts, rad)
     g = GridPacking(r, P._EPS, np.zeros(3), np.ones(3), lam)
     with mock.patch.object(_grid_module, "_PREFILTER", 1 if prefilter else 1 << 62):
-        got = g.add(pts[:existing], rad[:existing]) + g.add(pts[existing:], rad[existing:])
+        got = g.add(pts[:existing], rad[:existing], chunk)
+        got += g.add(pts[existing:], rad[existing:], chunk)
     assert got == ref.size  # two batches, and a rehash
     np.testing.assert_array_equal(g.points, pts[ref])
     np.testing.assert_array_equal(g.radii, rad[ref])
@@ -389,36 +392,46 @@ def test_grid_adaptive_covering_equals_brute_force():
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("b", [2, 4, 8])
-def test_block_prune_equals_voxel_prune(b):
+@pytest.mark.parametrize("b, adaptive", [(2, True), (4, True), (8, True), (2, False)])
+def test_block_prune_equals_voxel_prune(b, adaptive):
     """The voxel prune by blocks (a block one disk covers drops all its voxels) leaves
-    exactly the voxels that the voxel-by-voxel adaptive prune leaves, on a grid of
-    voxels of a thin shell (blocks partly filled, some covered, some not). Control:
-    blocks whose boxes are shrunk by a quarter drop voxels that no disk covers."""
+    exactly the voxels that the voxel-by-voxel prune leaves, adaptive or uniform (then
+    with the same sample lists), on a grid of voxels of a thin shell (blocks partly
+    filled, some covered, some not; uniform: blocks of half-diagonal below r, as
+    :func:`isojax.poisson._prune_voxels` makes them). Control: blocks whose boxes are
+    shrunk by a quarter drop voxels that no disk covers."""
     rng = np.random.default_rng(b)
-    r, lam, h = 0.02, 8.0, 0.01
+    r, lam, h = 0.02, 8.0 if adaptive else 1.0, 0.01
     ijk = np.stack(np.meshgrid(*[np.arange(40)] * 3, indexing="ij"), -1).reshape(-1, 3)
     c = (ijk + 0.5) * h - 0.2
     shell = np.abs(np.linalg.norm(c, axis=1) - 0.15) < 0.01
     org = ijk[shell] * h + 0.1  # away from the grid's origin
     size = np.full(org.shape, h)
-    frad = r * 2.0 ** rng.uniform(0, 3, (org.shape[0], 8))
+    frad = r * 2.0 ** rng.uniform(0, 3, (org.shape[0], 8)) if adaptive else None
     fr = GF.Fragments(org, size, rng.normal(size=(org.shape[0], 8)), frad, 0)
-    pts = org[rng.choice(org.shape[0], 300, replace=False)] + h * rng.random((300, 3))
+    npts = 300 if adaptive else 1500
+    pts = org[rng.choice(org.shape[0], npts, replace=False)] + h * rng.random((npts, 3))
     g = GridPacking(r, P._EPS, np.zeros(3), np.ones(3), lam)
-    g.add(pts, np.minimum(r * 2.0 ** rng.uniform(0, 3.2, 300), lam * r))
+    g.add(pts, np.minimum(r * 2.0 ** rng.uniform(0, 3.2, npts), lam * r) if adaptive else None)
     want = g.prune(fr)
     blocks = _grid_module.voxel_blocks(org, size, b)
     perm, starts, lo, hi = blocks
     assert np.array_equal(np.sort(perm), np.arange(org.shape[0]))
     assert np.all(org[perm] >= np.repeat(lo, np.diff(starts), axis=0))
     assert np.all(org[perm] + h <= np.repeat(hi, np.diff(starts), axis=0))
-    covered = _grid_module._covered_blocks(
-        *blocks, org, size, frad, r, *g._state(), g._rad, g.origin, g.inv, g.upper, g.eps
-    )
-    assert 0.1 < covered.mean() < 0.9
+    if adaptive:
+        covered = _grid_module._covered_blocks(
+            *blocks, org, size, frad, r, *g._state(), g._rad, g.origin, g.inv, g.upper, g.eps
+        )
+        assert 0.1 < covered.mean() < 0.9
     got = g.prune_blocks(fr, blocks)
-    for a, w in zip((got.org, got.vals, got.rad), (want.org, want.vals, want.rad), strict=True):
+    assert 0.1 * fr.n < want.n < 0.9 * fr.n
+    pairs = (got.org, got.vals, got.rad), (want.org, want.vals, want.rad)
+    if not adaptive:  # the children's covering tests use the lists, read to the first -1 or -2
+        ends = [np.where(np.cumsum(x < 0, axis=1) - (x < 0) > 0, -1, x) for x in (got.nb, want.nb)]
+        assert (ends[1] >= 0).sum() > want.n
+        pairs = (*pairs[0], ends[0]), (*pairs[1], ends[1])
+    for a, w in zip(*pairs, strict=True):
         np.testing.assert_array_equal(a, w)
     mid, half = 0.5 * (lo + hi), 0.375 * (hi - lo)
     shrunk = g.prune_blocks(fr, (perm, starts, mid - half, mid + half))
@@ -428,7 +441,7 @@ def test_block_prune_equals_voxel_prune(b):
 def test_block_prune_leaves_the_same_sampling(monkeypatch):
     """On a surface of more than 65 k voxels adaptive sampling prunes the voxels by
     blocks first, and gives for a key exactly the set it gives voxel by voxel;
-    the set is maximal under the paper's rule."""
+    the set is maximal under the paper's rule. The same for uniform sampling."""
     vol = isojax.examples.torus(224)
     surf = isojax.isosurface(vol, 0.0)
     assert int(np.asarray(surf.valid).sum()) >= P._BLOCK_VOXELS
@@ -449,6 +462,16 @@ def test_block_prune_leaves_the_same_sampling(monkeypatch):
     np.testing.assert_array_equal(pd.points, again.points)
     assert info.maximal and min_distance_ratio(pd) >= 1.0
     assert isojax.coverage(jax.random.key(9), pd, surf, n=200_000).ratio <= 1.0
+    # uniform, at a radius of at least 2 voxel diagonals (blocks of 2^3 voxels)
+    monkeypatch.undo()
+    monkeypatch.setattr(GridPacking, "prune_blocks", spy)
+    pd, info = isojax.poisson_disk(jax.random.key(8), surf, 0.02)
+    assert len(calls) == 2 and calls[1] < surf.num_cells
+    monkeypatch.setattr(P, "_BLOCK_VOXELS", 1 << 62)
+    again, _ = isojax.poisson_disk(jax.random.key(8), surf, 0.02)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(pd.points, again.points)
+    assert info.maximal and min_distance_ratio(pd) >= 1.0
 
 
 def test_compiled_radii_equal_numpy_trilinear():
