@@ -388,6 +388,22 @@ def _list_box(keys, head, nxt, pts, o, inv, lim, cx, cy, cz, hx, hy, hz, row, hi
     return -2 if _pairs_cover(pts, row, listed, cx, cy, cz, hx, hy, hz, lim) else -1
 
 
+@numba.njit(cache=True, nogil=True)
+def _list_fragment(org, size, i, keys, head, nxt, pts, o, inv, lim, nb, keep, last):
+    """:func:`_list_box` of box ``i`` (corner ``org[i]``, edges ``size[i]``) into
+    ``nb[i]``, trying sample ``last`` first; ``keep[i]``: no sample covers it. Returns
+    the sample to try first on the next box."""
+    h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
+    q = _list_box(
+        keys, head, nxt, pts, o, inv, lim,
+        org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2,
+        h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7),
+        nb[i], last,
+    )  # fmt: skip
+    keep[i] = q == -1
+    return q if q >= 0 else last
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
     """The boxes no sample covers (their vals, org, size) and their sample lists
@@ -402,16 +418,7 @@ def _covered(vals, org, size, keys, head, nxt, pts, o, inv, lim):
     for t in numba.prange(nchunk):
         last = -1
         for i in range(bounds[t], bounds[t + 1]):
-            h0, h1, h2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
-            q = _list_box(
-                keys, head, nxt, pts, o, inv, lim,
-                org[i, 0] + h0, org[i, 1] + h1, org[i, 2] + h2,
-                h0 * (1 + 1e-7), h1 * (1 + 1e-7), h2 * (1 + 1e-7),
-                nb[i], last,
-            )  # fmt: skip
-            keep[i] = q == -1
-            if q >= 0:
-                last = q
+            last = _list_fragment(org, size, i, keys, head, nxt, pts, o, inv, lim, nb, keep, last)
     idx = np.flatnonzero(keep)
     return vals[idx], org[idx], size[idx], nb[idx]
 
@@ -436,17 +443,9 @@ def _covered_in_blocks(perm, starts, blo, bhi, vals, org, size, keys, head, nxt,
         if last >= 0:
             continue  # keep[i] stays False for all its voxels
         for m in range(starts[b], starts[b + 1]):
-            i = perm[m]
-            g0, g1, g2 = 0.5 * size[i, 0], 0.5 * size[i, 1], 0.5 * size[i, 2]
-            q = _list_box(
-                keys, head, nxt, pts, o, inv, lim,
-                org[i, 0] + g0, org[i, 1] + g1, org[i, 2] + g2,
-                g0 * (1 + 1e-7), g1 * (1 + 1e-7), g2 * (1 + 1e-7),
-                nb[i], last,
-            )  # fmt: skip
-            keep[i] = q == -1
-            if q >= 0:
-                last = q
+            last = _list_fragment(
+                org, size, perm[m], keys, head, nxt, pts, o, inv, lim, nb, keep, last
+            )
     idx = np.flatnonzero(keep)
     return vals[idx], org[idx], size[idx], nb[idx]
 
