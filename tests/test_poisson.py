@@ -175,9 +175,13 @@ def test_greedy_is_sequential_on_random_graphs(seed, n, p):
     np.testing.assert_array_equal(got, want)
 
 
-def test_saturation_density_matches_rsa(sphere_surf):
-    """Counts of maximal sets on a sphere match 2-D RSA jamming; a non-maximal thrower fails."""
-    r = 0.03
+@pytest.mark.parametrize("r", [0.03, 0.012])
+def test_saturation_density_matches_rsa(sphere_surf, r):
+    """Counts of maximal sets on a sphere match 2-D RSA jamming; a non-maximal thrower fails.
+
+    At r = 0.03 gap filling starts at depth 1 (a voxel's diagonal is 1.2 r); at 0.012
+    (3.1 r) it starts at depth 2, after a split on the corner test alone
+    (:func:`isojax.poisson._gap_fill`)."""
     area = float(isojax.integrate(jax.random.key(0), sphere_surf, 1 << 20).value)
     expect = THETA_JAMMING * area / (math.pi * (0.5 * r * sphere_surf.scale) ** 2)
     counts = np.array(
