@@ -469,8 +469,11 @@ def _prune_voxels(run: _Run, fr: Fragments) -> Fragments:
     pack = run.pack
     if not isinstance(pack, GridPacking) or fr.n < _BLOCK_VOXELS or not pack.n:
         return _prune(run, fr)
-    f = _BLOCK_ADAPTIVE if fr.rad is not None else _BLOCK_UNIFORM
-    ratio = f * float(np.median(pack.radii)) / float(np.sqrt(np.sum(fr.size[0] ** 2)))
+    if fr.rad is None:
+        ratio = _BLOCK_UNIFORM * run.r_w  # every radius is r
+    else:
+        ratio = _BLOCK_ADAPTIVE * float(np.median(pack.radii))
+    ratio /= float(np.sqrt(np.sum(fr.size[0] ** 2)))
     b = min(1 << max(0, math.floor(math.log2(ratio))), _MAX_BLOCK)
     if b < 2:
         return _prune(run, fr)
