@@ -21,8 +21,8 @@ crosses itself (:func:`_embedded_band` tries every start; the bunny has 8 such c
 or of case 4 whose triangles are not the interpolant's pieces, as many and of the same
 Euler characteristic as the slice sweep finds (:func:`_mismatched`: cubes where skimage
 merges or splits pieces, or decides a face otherwise than the neighbour's mesh needs).
-:func:`refine_cubes` meshes them again 4 or 8 times finer and stitches them in (at
-``refine=1``: the bunny's 8, the pelvis's 124 at 200.3, all but 2 of its 119 at 200.5);
+:func:`refine_cubes` meshes them again 4, 8 or 16 times finer and stitches them in (at
+``refine=1``: the bunny's 8, the pelvis's 124 at 200.3, all of its 119 at 200.5);
 a cube left, counted in ``marching_cubes(...).metadata["unembedded_tunnels"]``, keeps
 skimage's mesh.
 
@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .topology import EDGES, FACES, OFFSETS, _cubes, ambiguous_faces, tie_faces
+from .topology import EDGES, FACES, OFFSETS, TIE, _cubes, ambiguous_faces, tie_faces
 
 
 def opposite_pair(corners: np.ndarray) -> np.ndarray:
@@ -252,10 +252,9 @@ def _embedded_band(a, b, verts, cube):
     return best
 
 
-def _mismatched(corners, disks, pieces, cubes, verts, faces, shape):
+def _mismatched(disks, pieces, cubes, verts, faces, shape):
     """(k, 3): the cubes whose triangles are not the interpolant's pieces, as many and of the
-    same Euler characteristic as :func:`_sweep` finds (``disks``, ``pieces``). A cube with a
-    face saddle exactly on the level has no topology and passes."""
+    same Euler characteristic as :func:`_sweep` finds (``disks``, ``pieces``)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -278,7 +277,7 @@ def _mismatched(corners, disks, pieces, cubes, verts, faces, shape):
     _, label = connected_components(g, directed=False)
     n_p = np.bincount(np.unique(nodes // nv * k + label) // k, minlength=m)
     bad = (n_p != pieces) | (n_v - n_e + n_f != disks)
-    return cubes[bad & ~tie_faces(corners).any(axis=1)]
+    return cubes[bad]
 
 
 def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarray):
@@ -298,7 +297,13 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     four = opposite_pair(corners)
     ambiguous = ambiguous_faces(corners).any(axis=1)
     checked = four | ambiguous
-    disks, pieces = _sweep(corners[checked])
+    # a face saddle exactly on the level (integer data) has no topology: judged as just below
+    # the level, where the side above joins, as skimage joins it (its test_face at a tie) and
+    # isojax.surface_topology counts it
+    tie = tie_faces(corners).any(axis=1)
+    swept = corners.copy()
+    swept[tie] += TIE * np.abs(corners[tie]).min(axis=1, keepdims=True)
+    disks, pieces = _sweep(swept[checked])
     cubes_fixed = []  # (cube, rows dropped, faces added)
     wrong = []
     if four.any():
@@ -309,7 +314,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
         cubes_fixed += tubes
 
     def result(out, fixed):
-        bad = _mismatched(corners[checked], disks, pieces, cubes[checked], verts, out, shape)
+        bad = _mismatched(disks, pieces, cubes[checked], verts, out, shape)
         w = np.array(wrong, np.int64).reshape(-1, 3)
         return out, len(fixed), np.unique(np.concatenate([w, bad]), axis=0)
 
@@ -346,7 +351,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
 # --------------------------------------------------------------------------- local refinement
 
 
-def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8), grow=4):
+def refine_cubes(P, F, cubes, corners_of, submesh, edge_vertex, ks=(4, 8, 16), grow=4):
     """The mesh with the cubes ``cubes`` meshed again, ``k`` times finer, and stitched in.
 
     For the cubes :func:`fix` leaves wrong (docs/design.md §7). A sub-box of a trilinear cube

@@ -112,7 +112,7 @@ def marching_cubes(surf: Isosurface, refine: int = 4, *, inside: str = "below"):
     O((h / refine)^2) error; ``refine=1`` is ordinary marching cubes (Lewiner, skimage) of the
     voxels, except where skimage decides a cube's interior wrongly (false tunnels in case 4,
     missed ones at ambiguous faces: corrected by :mod:`isojax._mc33`; a cube no local fix
-    corrects is meshed again 4 or 8 times finer and stitched in, and one that still is not
+    corrects is meshed again 4, 8 or 16 times finer and stitched in, and one that still is not
     right is counted in ``metadata["unembedded_tunnels"]``). Only boundary cells hold a
     surface, and only they are processed: the cells are
     grouped in bricks of about ``64 / refine`` cells per edge, each brick is meshed by

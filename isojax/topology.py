@@ -28,7 +28,9 @@ it. :func:`surface_topology` computes the components and the Euler characteristi
   grid's edges joined by each cube's corner sets.
 
 The level must not equal a grid value (integer data: use an x.5 level, docs/design.md §10), and the
-surface must not reach the volume's border (close it with :func:`isojax.close_surface`).
+surface must not reach the volume's border (close it with :func:`isojax.close_surface`). Where a
+face's saddle is exactly the level (a tie) the surface has no topology: it is counted with the
+side above the level joined there, as marching cubes joins it.
 """
 
 from __future__ import annotations
@@ -44,6 +46,10 @@ from ._jit import numba
 from ._rdt import roots01
 
 __all__ = ["surface_topology"]
+
+#: A face saddle exactly on the level is counted with the level lowered by this many times the
+#: smallest ``|F - c|`` (:func:`surface_topology`, :func:`isojax._mc33.fix`).
+TIE = 1e-6
 
 # corner n of a cube is (i, j, k) = (n >> 2, (n >> 1) & 1, n & 1), the order of a (2, 2, 2)
 # block; the slices are along k
@@ -213,8 +219,10 @@ def surface_topology(values, level) -> tuple[int, int]:
         The level ``c``. No voxel may equal it, and the surface must not reach the border.
         Where a face's saddle lies exactly on it (``A D = B C``: it happens in integer data
         even at x.5 levels, e.g. 18.5 * 23.5 = 23.5 * 18.5 on the pelvis) the surface pinches
-        to a point and has no topology; the count is then that of the level raised by
-        ``1e-6`` of the smallest ``|F - c|`` (no voxel changes side), with a warning.
+        to a point and has no topology; the count is then that of the level lowered by
+        :data:`TIE` times the smallest ``|F - c|`` (no voxel changes side), with a warning:
+        the side above the level joins through the saddle, as Lewiner's marching cubes
+        (scikit-image's ``test_face``) joins it at a tie.
 
     Returns
     -------
@@ -261,14 +269,16 @@ def surface_topology(values, level) -> tuple[int, int]:
     ties = int(tie_faces(corners).sum())  # (cube, face) pairs with a saddle on the level
     if ties:
         # a face saddle exactly on the level: the surface pinches to a point there and has no
-        # topology; count it just above the level (no voxel changes side)
-        delta = 1e-6 * float(np.abs(d).min())
+        # topology; count it just below the level (no voxel changes side), where the side
+        # above joins through the saddle, as marching cubes joins it
+        delta = TIE * float(np.abs(d).min())
         warnings.warn(
             f"{ties} ambiguous cube faces have their saddle exactly on the level {c:g} (the "
-            f"surface pinches to a point there): counted at the level + {delta:.3g}",
+            f"surface pinches to a point there): counted at the level - {delta:.3g}, where the "
+            "side above the level joins there (as in marching cubes)",
             stacklevel=2,
         )
-        corners = corners - delta
+        corners = corners + delta
     disks, roots = _cubes(np.ascontiguousarray(corners), EDGES, FACES)
     crossed = sum(
         int((s[1:] != s[:-1]).sum()) for s in (neg, np.moveaxis(neg, 1, 0), np.moveaxis(neg, 2, 0))

@@ -234,16 +234,44 @@ def test_torus_and_two_spheres():
     assert isojax.surface_topology(isojax.Volume(balls, spacing=0.1), 0.0) == (2, 4)
 
 
-def test_a_face_saddle_on_the_level_is_counted_just_above_it():
+def _tie_volume():
     """Two positive voxels diagonal on a face whose saddle is exactly the level (18.5 * 23.5 =
-    23.5 * 18.5): the surface pinches to a point. It is counted at the level just above, with
-    a warning: two blobs, as at level + 1e-3; just below they are one."""
+    23.5 * 18.5), the other two negative, in a negative box: the surface pinches to a point."""
     v = np.full((6, 6, 6), -1000.0)
     v[2, 2, 2], v[3, 3, 2], v[2, 3, 2], v[3, 2, 2] = 18.5, 23.5, -23.5, -18.5
+    return v
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_face_saddle_on_the_level_is_counted_as_marching_cubes_joins_it(sign):
+    """A tie is counted just below the level, with a warning: the side above joins through the
+    saddle, as skimage's Lewiner marching cubes joins it at a tie, and so isojax's marching
+    cubes, whose checks judge the cube so, agrees. Negated (the other diagonal above) too.
+    The other convention, the level just above, counts otherwise (the negative control)."""
+    v = sign * _tie_volume()
     with pytest.warns(UserWarning, match="saddle exactly on the level"):
         at = isojax.surface_topology(v, 0.0)
-    assert at == isojax.surface_topology(v, 1e-3) == (2, 4)
-    assert isojax.surface_topology(v, -1e-3) == (1, 2)
+    below, above = isojax.surface_topology(v, -1e-3), isojax.surface_topology(v, 1e-3)
+    assert at == below == ((1, 2) if sign > 0 else (2, 4)) and above != below
+    sv, sf, _, _ = skimage_mc(v.astype(np.float32), 0.0)
+    sk = trimesh.Trimesh(sv, sf, process=False)
+    assert (len(sk.split(only_watertight=False)), sk.euler_number) == at
+    mc = isojax.marching_cubes(isojax.isosurface(isojax.Volume(v), 0.0), refine=1)
+    assert mc.euler_number == at[1] and mc.metadata["unembedded_tunnels"] == 0
+
+
+def test_a_tie_cube_decided_the_other_way_is_wrong():
+    """:func:`isojax._mc33.fix` judges a cube with a tie face as the count does (the side above
+    the level joined): given the mesh of the level just above (the two blobs apart), it reports
+    both cubes of the tie face wrong; given skimage's mesh at the level, none. Until stop 30 tie
+    cubes were exempt, and the first passed too."""
+    from isojax import _mc33
+
+    v = _tie_volume()
+    cubes = np.argwhere(np.ones((5, 5, 5), bool))
+    for shift, wrong in ((0.0, []), (1e-3, [[2, 2, 1], [2, 2, 2]])):
+        sv, sf, _, _ = skimage_mc((v - shift).astype(np.float32), 0.0)
+        assert _mc33.fix(v, cubes, sv, sf)[2].tolist() == wrong
 
 
 def test_surface_topology_rejects_bad_input():
@@ -372,3 +400,33 @@ def test_pelvis_marching_cubes_has_the_exact_topology(monkeypatch):
         assert (
             isojax.marching_cubes(surf, refine=1, inside="above").metadata["unembedded_tunnels"] > 0
         )
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "vhf_pelvis.nrrd")), reason="no data")
+def test_pelvis_at_a_level_with_ties_has_the_counted_topology(monkeypatch):
+    """The pelvis at 200.5, closed: 15 face saddles exactly on the level (ties). Its marching
+    cubes has the counted components and Euler characteristic (3,245, 2,032: ties joined on the
+    side above, as skimage joins them) with no cube left wrong. Two of its wrong cubes, meeting
+    along an edge, each need the cube beside both in their group, and that cube meshed 4 or 8
+    times finer has a sub-cube skimage decides wrongly (its corner at -0.5 of a range of 170):
+    16 times finer it is right. Control: with 4 and 8 alone both cubes are left as skimage made
+    them (until stop 30: 3,245 and 2,032 against a count of 2,034, the ties counted the other
+    way)."""
+    import nrrd
+
+    v, _ = nrrd.read(os.path.join(DATA, "vhf_pelvis.nrrd"))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 200.5, inside="above", width=2)
+    with pytest.warns(UserWarning, match="30 ambiguous cube faces have their saddle"):
+        exact = isojax.surface_topology(vol, 200.5)
+    assert exact == (3245, 2032)
+    surf = isojax.isosurface(vol, 200.5)
+    mc = isojax.marching_cubes(surf, refine=1, inside="above")
+    assert mc.metadata["unembedded_tunnels"] == 0
+    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
+    assert mc.is_watertight and mc.is_winding_consistent
+    assert not crossing_faces(mc.vertices, mc.faces).any()
+    single = _mc33.refine_cubes
+    with monkeypatch.context() as m:
+        m.setattr(_mc33, "refine_cubes", lambda *a, **k: single(*a, **{**k, "ks": (4, 8)}))
+        coarse = isojax.marching_cubes(surf, refine=1, inside="above")
+    assert coarse.metadata["unembedded_tunnels"] == 2
