@@ -14,7 +14,9 @@ same samples with the surface's topology instead:
    grows the samples' geodesic Voronoi regions: the mesh's analogue of the restricted
    Voronoi diagram. A component with no sample gets one at a vertex.
 3. **Contraction.** Every other vertex is collapsed into its region's root along the
-   Dijkstra tree, farthest first, each collapse only if it passes the **link condition**
+   Dijkstra tree, farthest first within its region, the regions (and, in step 2, the samples)
+   taken in a sweep through space, so that consecutive collapses touch the same faces and
+   grid cells; each collapse only if it passes the **link condition**
    (the two ends' common neighbours are the two opposite vertices, and the component keeps
    more than 4 vertices). A collapse with the link condition is a homeomorphism of the
    surface (Dey, Edelsbrunner, Guha and Nekhayev, "Topology preserving edge contraction",
@@ -69,6 +71,7 @@ from ._jit import numba
 _FOLD = -0.99  # cos of the sharpest dihedral the contraction makes between two triangles
 _FLAT = np.cos(np.radians(30.0))  # flips only in quads flat to 30 degrees
 _CANDIDATES = 8  # nearest mesh vertices tried as a sample's root
+_SWEEP = 4.0  # block edge of the contraction's sweep, in grid cells (2 median edges each)
 
 
 # --------------------------------------------------------------------------- embedding
@@ -352,6 +355,22 @@ def _faces_of(a, F, falive, vhead, vf, vn):
 
 
 @numba.njit(cache=True)
+def _sweep_keys(x, lo, size):
+    """Morton keys of the blocks of edge ``size`` (from ``lo``) holding the points ``x``."""
+    out = np.empty(x.shape[0], np.int64)
+    for q in range(x.shape[0]):
+        i0 = max(0, int((x[q, 0] - lo[0]) / size))
+        i1 = max(0, int((x[q, 1] - lo[1]) / size))
+        i2 = max(0, int((x[q, 2] - lo[2]) / size))
+        k = 0
+        for bit in range(20):
+            k |= (((i0 >> bit) & 1) << (3 * bit) | ((i1 >> bit) & 1) << (3 * bit + 1)
+                  | ((i2 >> bit) & 1) << (3 * bit + 2))  # fmt: skip
+        out[q] = k
+    return out
+
+
+@numba.njit(cache=True)
 def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     """Steps 2-4 (module docstring) on the mesh (P, F), in place; see :func:`contract`.
 
@@ -371,7 +390,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     ns = seeds.shape[0]
     root = np.full(ns, -1, np.int64)
     isroot = np.zeros(nv, np.bool_)
-    for s in range(ns):
+    for s in np.argsort(_sweep_keys(seeds, lo, _SWEEP * g), kind="mergesort"):
         for ci in range(cand.shape[1]):
             a = cand[s, ci]
             if isroot[a] or frozen[a]:
@@ -401,7 +420,11 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
             isroot[a] = True
     ptr, nbr = _adjacency(F, nv)
     dist, lab, par = _regions(P, ptr, nbr, np.flatnonzero(isroot))
-    order = np.argsort(-dist)
+    # farthest first within a region, the regions in a sweep through space (Morton order of
+    # their roots' blocks): consecutive collapses then touch the same faces and grid cells
+    first = np.argsort(-dist, kind="mergesort")
+    order = first[np.argsort(_sweep_keys(P[np.flatnonzero(isroot)], lo, _SWEEP * g)[lab[first]],
+                             kind="mergesort")]  # fmt: skip
     ncomp = np.zeros(comp.max() + 1, np.int64)
     for a in range(nv):
         ncomp[comp[a]] += 1
