@@ -370,6 +370,23 @@ def test_bunny_marching_cubes_has_the_exact_topology(monkeypatch):
     assert crossing_faces(old.vertices, old.faces).any()
 
 
+def _pelvis_marching_cubes(level):
+    """(counted topology, surface, marching cubes) of the pelvis closed at ``level``, the mesh
+    checked: of that topology, watertight, consistently wound, embedded, no cube left wrong."""
+    import nrrd
+
+    v, _ = nrrd.read(os.path.join(DATA, "vhf_pelvis.nrrd"))
+    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), level, inside="above", width=2)
+    exact = isojax.surface_topology(vol, level)
+    surf = isojax.isosurface(vol, level)
+    mc = isojax.marching_cubes(surf, refine=1, inside="above")
+    assert mc.metadata["unembedded_tunnels"] == 0
+    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
+    assert mc.is_watertight and mc.is_winding_consistent
+    assert not crossing_faces(mc.vertices, mc.faces).any()
+    return exact, surf, mc
+
+
 @pytest.mark.skipif(not os.path.exists(os.path.join(DATA, "vhf_pelvis.nrrd")), reason="no data")
 def test_pelvis_marching_cubes_has_the_exact_topology(monkeypatch):
     """The pelvis at 200.3 (no face saddle on the level), closed: isojax's marching cubes is of
@@ -377,17 +394,7 @@ def test_pelvis_marching_cubes_has_the_exact_topology(monkeypatch):
     Dozens of its cubes need meshing again finer, some with a neighbour whose shared face
     skimage decided otherwise (``_mc33.refine_cubes`` grows the group). Control: without the
     finer cubes the topology is wrong."""
-    import nrrd
-
-    v, _ = nrrd.read(os.path.join(DATA, "vhf_pelvis.nrrd"))
-    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 200.3, inside="above", width=2)
-    exact = isojax.surface_topology(vol, 200.3)
-    surf = isojax.isosurface(vol, 200.3)
-    mc = isojax.marching_cubes(surf, refine=1, inside="above")
-    assert mc.metadata["unembedded_tunnels"] == 0
-    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
-    assert mc.is_watertight and mc.is_winding_consistent
-    assert not crossing_faces(mc.vertices, mc.faces).any()
+    exact, surf, mc = _pelvis_marching_cubes(200.3)
     assert np.unique(np.asarray(mc.faces)).size == len(mc.vertices)  # no vertex left unused
     with monkeypatch.context() as m:
         m.setattr(_mc33, "refine_cubes", _no_finer_cubes)
@@ -412,19 +419,9 @@ def test_pelvis_at_a_level_with_ties_has_the_counted_topology(monkeypatch):
     16 times finer it is right. Control: with 4 and 8 alone both cubes are left as skimage made
     them (until stop 30: 3,245 and 2,032 against a count of 2,034, the ties counted the other
     way)."""
-    import nrrd
-
-    v, _ = nrrd.read(os.path.join(DATA, "vhf_pelvis.nrrd"))
-    vol = isojax.close_surface(isojax.Volume(v, spacing=1.0), 200.5, inside="above", width=2)
     with pytest.warns(UserWarning, match="30 ambiguous cube faces have their saddle"):
-        exact = isojax.surface_topology(vol, 200.5)
+        exact, surf, _ = _pelvis_marching_cubes(200.5)
     assert exact == (3245, 2032)
-    surf = isojax.isosurface(vol, 200.5)
-    mc = isojax.marching_cubes(surf, refine=1, inside="above")
-    assert mc.metadata["unembedded_tunnels"] == 0
-    assert topology(np.asarray(mc.faces), len(mc.vertices)) == exact
-    assert mc.is_watertight and mc.is_winding_consistent
-    assert not crossing_faces(mc.vertices, mc.faces).any()
     single = _mc33.refine_cubes
     with monkeypatch.context() as m:
         m.setattr(_mc33, "refine_cubes", lambda *a, **k: single(*a, **{**k, "ks": (4, 8)}))
