@@ -419,12 +419,12 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
             has[comp[a]] = True
             isroot[a] = True
     ptr, nbr = _adjacency(F, nv)
-    dist, lab, par = _regions(P, ptr, nbr, np.flatnonzero(isroot))
+    roots = np.flatnonzero(isroot)
+    dist, lab, par = _regions(P, ptr, nbr, roots)
     # farthest first within a region, the regions in a sweep through space (Morton order of
     # their roots' blocks): consecutive collapses then touch the same faces and grid cells
     first = np.argsort(-dist, kind="mergesort")
-    order = first[np.argsort(_sweep_keys(P[np.flatnonzero(isroot)], lo, _SWEEP * g)[lab[first]],
-                             kind="mergesort")]  # fmt: skip
+    order = first[np.argsort(_sweep_keys(P[roots], lo, _SWEEP * g)[lab[first]], kind="mergesort")]
     ncomp = np.zeros(comp.max() + 1, np.int64)
     for a in range(nv):
         ncomp[comp[a]] += 1

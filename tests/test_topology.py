@@ -265,8 +265,6 @@ def test_a_tie_cube_decided_the_other_way_is_wrong():
     the level joined): given the mesh of the level just above (the two blobs apart), it reports
     both cubes of the tie face wrong; given skimage's mesh at the level, none. Until stop 30 tie
     cubes were exempt, and the first passed too."""
-    from isojax import _mc33
-
     v = _tie_volume()
     cubes = np.argwhere(np.ones((5, 5, 5), bool))
     for shift, wrong in ((0.0, []), (1e-3, [[2, 2, 1], [2, 2, 2]])):
