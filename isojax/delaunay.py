@@ -84,6 +84,12 @@ _ON_SURFACE = 1e-3  # |F - c| allowed for a sample, relative to its cell's value
 _INSIDE = ("below", "above")
 _BUDGET = 4  # refinement inserts at most this many points per sample by default ...
 _MIN_BUDGET = 100_000  # ... or this many, whichever is more
+# the default mesh repairs the plain one only where at most this many samples (or this share
+# of them) have restricted triangles that are not one disk, or none: beyond that the repaired
+# mesh has never had the surface's topology (docs/design.md §7), and the Delaunay
+# tetrahedralisation it needs is a third of the CT meshes' time
+_REPAIR_MIN = 32
+_REPAIR_RATE = 1e-3
 
 
 def _sign(inside: str) -> float:
@@ -270,7 +276,10 @@ def restricted_delaunay(
         for all) and its extra vertices are marching-cubes vertices (surface points).
         Where a component of marching cubes is nearest to no sample (a blob within ``r`` of
         another part, which a maximal sampling may leave without one: the CT scans), the
-        restricted Delaunay mesh cannot have that topology and is not built.
+        restricted Delaunay mesh cannot have that topology and is not built; where more than
+        32 samples and 0.1 % of them are in no disk of its triangles (``plain_defects``;
+        0.5-1.5 % on CT scans), it is not repaired (the repaired mesh has never had the
+        topology there).
     max_points : int, optional
         At most this many points are inserted (default ``max(100000, 4 n)``).
 
@@ -293,7 +302,8 @@ def restricted_delaunay(
         repair; the faces they make are Delaunay but not restricted Delaunay) and
         ``certified`` (no violation left). Refinement does not yet certify every input.
         With ``exact`` (closed surfaces): ``method`` (``"restricted Delaunay"`` or
-        ``"contracted marching cubes"``), ``reference`` (marching cubes' ``euler``,
+        ``"contracted marching cubes"``), ``plain_defects`` (samples of the plain mesh in no
+        disk of triangles, where it was built), ``reference`` (marching cubes' ``euler``,
         ``components``, ``refine`` and ``unembedded_tunnels``: cubes it could not make the
         interpolant's, usually 0), ``components``, and for a contracted mesh
         ``inserted`` (its extra vertices, after the samples), ``unplaced`` (samples in no
@@ -353,19 +363,26 @@ def restricted_delaunay(
         pts, faces, report = _contracted(pts, mc, ref, near_box, prep)
     else:
         fc = _triangulate(pts, rho, uniform, cells, sign)
-        if refine:
-            limit = _check_max_points(max_points, n)
-            pts, fc, report = _refine_loop(
-                pts, rho, fc, cells, sign, near_box, surf, inside, limit, manifold
-            )
-        elif manifold:
-            fc, moved, attached = _made_manifold(pts, fc)
-            report = dict(moved_tetrahedra=moved, attached=attached)
-        faces, xs = fc.faces, fc.crossings
-        repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
-        if exact:
-            pts, faces, more = _exact(pts, faces, mc, ref, near_box, prep)
-            report.update(more)
+        defects = _defects(fc.faces, n) if exact else 0
+        if defects > max(_REPAIR_MIN, _REPAIR_RATE * n):
+            # this far from a manifold, the repair has never given the surface's topology
+            # (docs/design.md §7): contract without it
+            pts, faces, report = _contracted(pts, mc, ref, near_box, prep)
+            report["plain_defects"] = defects
+        else:
+            if refine:
+                limit = _check_max_points(max_points, n)
+                pts, fc, report = _refine_loop(
+                    pts, rho, fc, cells, sign, near_box, surf, inside, limit, manifold
+                )
+            elif manifold:
+                fc, moved, attached = _made_manifold(pts, fc)
+                report = dict(moved_tetrahedra=moved, attached=attached)
+            faces, xs = fc.faces, fc.crossings
+            repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
+            if exact:
+                pts, faces, more = _exact(pts, faces, mc, ref, near_box, prep)
+                report.update(more, plain_defects=defects)
     if report is not None and report.get("method") == "contracted marching cubes":
         xs = pts[faces].mean(axis=1)
         repaired = np.ones(len(faces), bool)
@@ -614,6 +631,15 @@ def _refine_loop(pts, rho, fc, cells, sign, near_box, surf, inside, limit, manif
             probe_components=probes.components,
         ),
     )
+
+
+def _defects(faces: np.ndarray, n: int) -> int:
+    """Samples whose triangles are not one disk (:func:`isojax._manifold._mesh_bad`) or
+    that are in none."""
+    faces = np.ascontiguousarray(faces, np.int64)
+    used = np.zeros(n, bool)
+    used[faces.ravel()] = True
+    return int(np.count_nonzero(_manifold._mesh_bad(faces, n) | ~used))
 
 
 def _made_manifold(pts, fc: Facets):

@@ -66,6 +66,48 @@ def test_headsq_default_mesh_has_the_exact_topology():
     assert len(elems) > len(mesh.faces)
 
 
+def test_a_plain_mesh_far_from_a_manifold_is_contracted_without_the_repair(monkeypatch):
+    """headsq at r = 0.012, key 3: 203 samples of the plain restricted Delaunay mesh are in no
+    disk of triangles (every CT scan: 0.5-1.5 % of the samples), so the default mesh is
+    contracted without the tetrahedra-moving repair. Control: with the repair forced, its mesh
+    has another topology and is discarded, and the result is the same mesh bit for bit."""
+    from isojax import _manifold, delaunay
+
+    _, surf = headsq_closed()
+    pd, _ = isojax.poisson_disk(jax.random.key(3), surf, radius=0.012)
+    calls = []
+    repair = _manifold.manifold_faces
+    monkeypatch.setattr(_manifold, "manifold_faces", lambda *a: calls.append(1) or repair(*a))
+    mesh = isojax.restricted_delaunay(pd, surf)
+    md = mesh.metadata
+    assert md["plain_defects"] == 203 and not calls
+    assert md["method"] == "contracted marching cubes" and md["certified"]
+    monkeypatch.setattr(delaunay, "_REPAIR_MIN", 10**9)
+    forced = isojax.restricted_delaunay(pd, surf)
+    assert calls and forced.metadata["method"] == "contracted marching cubes"
+    assert np.array_equal(forced.vertices, mesh.vertices)
+    assert np.array_equal(forced.faces, mesh.faces)
+
+
+def test_a_plain_mesh_with_few_defects_is_still_repaired(monkeypatch):
+    """A smooth 48^3 random field at r = 0.01 (seed 2): 4 samples in no disk, the repair runs
+    and its mesh has the surface's topology, so the default mesh is restricted Delaunay.
+    Control: with no defect allowed, the same samples are contracted."""
+    from isojax import delaunay
+
+    vol = random_field(48, 2)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(2), surf, radius=0.01)
+    mesh = isojax.restricted_delaunay(pd, surf)
+    assert mesh.metadata["plain_defects"] == 4
+    assert mesh.metadata["method"] == "restricted Delaunay" and mesh.metadata["certified"]
+    assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == isojax.surface_topology(vol, 0)
+    monkeypatch.setattr(delaunay, "_REPAIR_MIN", 0)
+    monkeypatch.setattr(delaunay, "_REPAIR_RATE", 0.0)
+    pd2 = isojax.restricted_delaunay(pd, surf)
+    assert pd2.metadata["method"] == "contracted marching cubes"
+
+
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), radius=st.sampled_from([0.06, 0.1]))
 def test_random_fields_default_mesh_is_exact(seed, radius):
