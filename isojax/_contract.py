@@ -63,7 +63,6 @@ from ._embed import (
     _normal,
     _pt,
     _sub,
-    _tri_cross,
     crossing_faces,
 )
 from ._jit import numba
@@ -128,13 +127,14 @@ def _grid_drop(fi, grid):
 
 
 @numba.njit(cache=True)
-def _new_grid(F, P, lo, g, dims):
-    """The grid of :func:`_grid_add` holding every face of ``F``."""
+def _new_grid(F, P, lo, g, dims, m=-1):
+    """The grid of :func:`_grid_add` holding the faces of ``F`` (the first ``m``; room for
+    all)."""
     nf = F.shape[0]
     grid = (lo, g, dims, np.full(dims[0] * dims[1] * dims[2], -1, np.int64),
             np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64), np.empty(4 * nf, np.int64),
             np.zeros(nf, np.int64), np.empty((nf, 6)), np.zeros(1, np.int64))  # fmt: skip
-    for i in range(nf):
+    for i in range(nf if m < 0 else m):
         grid = _grid_add(i, F, P, grid)
     return grid
 
@@ -165,9 +165,10 @@ def _compact(grid):
 
 
 @numba.njit(cache=True)
-def _clear(new, old, F, P, seen, scale, grid):
+def _clear(new, old, F, P, seen, scale, grid, fold=_FOLD):
     """The triangles ``new`` (k, 3) are not degenerate and cross neither each other nor a
-    live face but the faces ``old``, those they replace.
+    live face but the faces ``old``, those they replace (nor fold onto one sharper than
+    ``fold``, a cosine).""
 
     Every live face whose box meets a new face's is tested: the grid (:func:`_grid_add`)
     is walked once over the cells of the new faces' common box. ``seen[-1]`` counts the
@@ -193,7 +194,7 @@ def _clear(new, old, F, P, seen, scale, grid):
             ub[c] = min(ub[c], b[c])
             ub[3 + c] = max(ub[3 + c], b[3 + c])
         for j in range(i):
-            if _crosses(P, t, n, new[j], (nrm[j, 0], nrm[j, 1], nrm[j, 2]), tol, _FOLD):
+            if _crosses(P, t, n, new[j], (nrm[j, 0], nrm[j, 1], nrm[j, 2]), tol, fold):
                 return False
     seen[-1] += 1
     mark = seen[-1]
@@ -232,7 +233,7 @@ def _clear(new, old, F, P, seen, scale, grid):
                         if ng[0] != ng[0]:
                             ng = _normal(P, g[0], g[1], g[2])
                         ni = (nrm[i, 0], nrm[i, 1], nrm[i, 2])
-                        if _crosses(P, new[i], ni, g, ng, tol, _FOLD):
+                        if _crosses(P, new[i], ni, g, ng, tol, fold):
                             return False
     return True
 
@@ -661,12 +662,8 @@ def contract(
     S = np.asarray(seeds, np.float64)
     nv = V.shape[0]
     ncomp, comp, tree, cand = prepare(V, F0, S) if prepared is None else prepared
-    lo = V.min(axis=0)
-    ext = V.max(axis=0) - lo
-    scale = float(np.linalg.norm(ext))
-    edge = float(np.median(np.linalg.norm(V[F0[:, 0]] - V[F0[:, 1]], axis=1)))
-    g = max(2.0 * edge, float(np.cbrt(np.prod(ext) / 1e7)), 1e-300)  # at most ~1e7 cells
-    dims = (np.floor(ext / g) + 1).astype(np.int64)
+    lo, g, dims = _grid_frame(V, F0)
+    scale = float(np.linalg.norm(V.max(axis=0) - lo))
     frozen = np.zeros(nv, bool)
     for rnd in range(rounds + 1):
         P, F = V.copy(), F0.copy()
@@ -706,53 +703,68 @@ def contract(
 
 
 def _split_in(root, P, F, S, scale):
-    """Each seed with no root splits the nearest of the faces near it (by centroid) into three
-    at itself, the first that crosses no face near it: (roots, positions, faces)."""
+    """Each seed with no root splits one of the 128 faces nearest to it (by centroid), the
+    nearest that crosses no face when split into three at the seed (:func:`_clear`): (roots,
+    positions, faces)."""
     from scipy.spatial import cKDTree
 
     todo = np.flatnonzero(root < 0)
     if todo.size == 0 or len(F) == 0:
         return root, P, F
+    base = len(P)
     P = np.concatenate([P, S[todo]])
-    F = F.copy()
-    cen = P[F].mean(axis=1)
-    tree = cKDTree(cen)
-    size = float(np.median(np.linalg.norm(P[F[:, 0]] - P[F[:, 1]], axis=1)))
+    k = min(128, len(F))
+    cand = cKDTree(P[F].mean(axis=1)).query(S[todo], k=k)[1].reshape(len(todo), k)
+    out = np.empty((len(F) + 2 * len(todo), 3), np.int64)
+    out[: len(F)] = F
+    lo, g, dims = _grid_frame(P, F)
+    # a fold as sharp as marching cubes' own fins (slabs thinner than a voxel) only where no
+    # face takes the seed without: the certificate's limit, an overlap
+    folds = np.array([_FOLD, _OVERLAP])
+    got, m = _split_all(todo, cand, P, out, len(F), base, folds, scale, lo, g, dims)
     root = root.copy()
-    added = []
-    for i, s in enumerate(todo):
-        v = len(P) - len(todo) + i
-        faces = np.atleast_1d(tree.query(S[s], k=min(128, len(F)))[1])
-        # a fold as sharp as marching cubes' own fins (slabs thinner than a voxel) only where
-        # no face takes the seed without: the certificate's limit, an overlap
-        for fold, f in [(fold, f) for fold in (_FOLD, _OVERLAP) for f in faces]:
-            x, y, z = F[f]
-            new = np.array([[x, y, v], [y, z, v], [z, x, v]], np.int64)
-            tri = P[F[f]]
-            reach = float(np.linalg.norm(tri - S[s], axis=1).max()) + 2 * size
-            near = np.array([h for h in tree.query_ball_point(S[s], reach) if h != f], np.int64)
-            near = np.concatenate([near, np.asarray(added, np.int64)])
-            if _new_cross(P, new, F[near], scale * 1e-7, fold):
-                continue
-            F[f] = new[0]
-            F = np.concatenate([F, new[1:]])
-            added += [f, len(F) - 2, len(F) - 1]  # faces the centroid tree does not know
-            root[s] = v
-            break
-    return root, P, F
+    root[todo[got]] = base + np.flatnonzero(got)
+    return root, P, out[:m]
+
+
+def _grid_frame(P, F):
+    """(lo, cell, dims) of the face grid of a mesh: cells of two median edges, at most about
+    1e7 of them."""
+    lo = P.min(axis=0)
+    ext = P.max(axis=0) - lo
+    edge = float(np.median(np.linalg.norm(P[F[:, 0]] - P[F[:, 1]], axis=1)))
+    g = max(2.0 * edge, float(np.cbrt(np.prod(ext) / 1e7)), 1e-300)
+    return lo, g, (np.floor(ext / g) + 1).astype(np.int64)
 
 
 @numba.njit(cache=True)
-def _new_cross(P, new, others, tol, fold):
-    """One of the triangles ``new`` crosses another of them or one of ``others`` (or folds
-    onto it sharper than ``fold``, a cosine)."""
-    for i in range(new.shape[0]):
-        for j in range(i):
-            if _tri_cross(P, new[i], new[j], tol, fold):
-                return True
-        for h in range(others.shape[0]):
-            if not _apart(_box(P, new[i], tol), _box(P, others[h], 0.0)) and _tri_cross(
-                P, new[i], others[h], tol, fold
-            ):
-                return True
-    return False
+def _split_all(todo, cand, P, F, m, base, folds, scale, lo, g, dims):
+    """:func:`_split_in`'s splits, in place: seed ``todo[i]`` is vertex ``base + i`` of ``P``
+    and tries its candidate faces ``cand[i]`` with each fold limit of ``folds`` in turn;
+    ``F`` has room for the new faces after its first ``m``. Returns (split per seed, faces)."""
+    grid = _new_grid(F, P, lo, g, dims, m)
+    seen = np.zeros(F.shape[0] + 1, np.int64)
+    got = np.zeros(todo.shape[0], np.bool_)
+    new = np.empty((3, 3), np.int64)
+    old = np.empty(1, np.int64)
+    for i in range(todo.shape[0]):
+        v = base + i
+        for fold in folds:
+            for f in cand[i]:
+                x, y, z = F[f, 0], F[f, 1], F[f, 2]
+                new[0, 0], new[0, 1], new[0, 2] = x, y, v
+                new[1, 0], new[1, 1], new[1, 2] = y, z, v
+                new[2, 0], new[2, 1], new[2, 2] = z, x, v
+                old[0] = f
+                if _clear(new, old, F, P, seen, scale, grid, fold):
+                    F[f] = new[0]
+                    F[m] = new[1]
+                    F[m + 1] = new[2]
+                    for h in (f, m, m + 1):
+                        grid = _grid_add(h, F, P, grid)
+                    m += 2
+                    got[i] = True
+                    break
+            if got[i]:
+                break
+    return got, m

@@ -84,6 +84,8 @@ _ON_SURFACE = 1e-3  # |F - c| allowed for a sample, relative to its cell's value
 _INSIDE = ("below", "above")
 _BUDGET = 4  # refinement inserts at most this many points per sample by default ...
 _MIN_BUDGET = 100_000  # ... or this many, whichever is more
+_MC_REFINE = 3  # the default mesh's marching cubes: at most this many fine cells per voxel edge,
+_MC_RETRY = 6  # ... or this many, where a sample is left in no triangle
 # the default mesh repairs the plain one only where at most this many samples (or this share
 # of them) have restricted triangles that are not one disk, or none: beyond that the repaired
 # mesh has never had the surface's topology (docs/design.md §7), and the Delaunay
@@ -356,18 +358,22 @@ def restricted_delaunay(
     report = None
     manifold = repair and not sides.any()  # a closed surface
     exact = exact and manifold and not refine
-    mc, ref = _reference(surf, inside, n) if exact else (None, None)
-    prep = prepare(mc.vertices, mc.faces, pts) if exact else None
+
+    def finer(r=None):  # marching cubes (refinement r), its topology, prepared for contraction
+        mc, ref = _reference(surf, inside, n, r)
+        return mc, ref, prepare(mc.vertices, mc.faces, pts)
+
+    mc, ref, prep = finer() if exact else (None, None, None)
     if exact and not _every_part_sampled(prep, mc.faces):
         # the restricted Delaunay mesh lacks a component: contract without trying it
-        pts, faces, report = _contracted(pts, mc, ref, near_box, prep)
+        pts, faces, report = _contracted(pts, mc, ref, near_box, prep, finer)
     else:
         fc = _triangulate(pts, rho, uniform, cells, sign)
         defects = _defects(fc.faces, n) if exact else 0
         if defects > max(_REPAIR_MIN, _REPAIR_RATE * n):
             # this far from a manifold, the repair has never given the surface's topology
             # (docs/design.md §7): contract without it
-            pts, faces, report = _contracted(pts, mc, ref, near_box, prep)
+            pts, faces, report = _contracted(pts, mc, ref, near_box, prep, finer)
             report["plain_defects"] = defects
         else:
             if refine:
@@ -381,7 +387,7 @@ def restricted_delaunay(
             faces, xs = fc.faces, fc.crossings
             repaired = np.zeros(len(faces), bool) if fc.repaired is None else fc.repaired
             if exact:
-                pts, faces, more = _exact(pts, faces, mc, ref, near_box, prep)
+                pts, faces, more = _exact(pts, faces, mc, ref, near_box, prep, finer)
                 report.update(more, plain_defects=defects)
     if report is not None and report.get("method") == "contracted marching cubes":
         xs = pts[faces].mean(axis=1)
@@ -414,23 +420,30 @@ def restricted_delaunay(
     return _frame.mesh_to_world(frame, mesh, vertices=world)
 
 
-def _reference(surf, inside, n):
+def _reference(surf, inside, n, r=None):
     """(marching cubes, its topology): :func:`isojax.marching_cubes` of the surface in the
-    samples' (cells') frame, refined (at most 3 fine cells per voxel edge) until it has 3
-    vertices per sample, so that every sample finds a vertex of its own. (Where skimage
+    samples' (cells') frame, ``r`` fine cells per voxel edge, or by default refined (at most
+    ``_MC_REFINE``) until it has 3 vertices per sample, so that every sample finds a vertex of
+    its own (a seed without one splits a face instead). The vertices grow as the square of the
+    refinement, so the first try after the voxels' is the refinement that square predicts.
+    (Where skimage
     decides a cube wrongly and no local fix corrects it, ``marching_cubes`` meshes that cube
     again finer: ``isojax._mc33.refine_cubes``.)"""
     from .quality import _components, marching_cubes
 
     aligned = dataclasses.replace(surf, frame=None)
-    r = 1
-    mc = marching_cubes(aligned, refine=1, inside=inside)
-    while r < 3 and len(mc.vertices) < 3 * n:
-        r += 1
+    search, r = r is None, r or 1
+    mc = marching_cubes(aligned, refine=r, inside=inside)
+    while search and r < _MC_REFINE and len(mc.vertices) < 3 * n:
+        guess = int(np.sqrt(3 * n / max(len(mc.vertices), 1)) * r) if r == 1 else 0
+        r = min(_MC_REFINE, max(r + 1, guess))
         mc = marching_cubes(aligned, refine=r, inside=inside)
-    ref = dict(euler=int(mc.euler_number), refine=r)
-    ref["unembedded_tunnels"] = int(mc.metadata["unembedded_tunnels"])
-    ref["components"] = _components(mc.edges, len(mc.vertices), np.unique(mc.faces))
+    f, nv = np.asarray(mc.faces, np.int64), len(mc.vertices)
+    edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    used = np.unique(f)
+    ref = dict(euler=int(used.size - np.unique(edges[:, 0] * nv + edges[:, 1]).size + len(f)))
+    ref.update(refine=r, unembedded_tunnels=int(mc.metadata["unembedded_tunnels"]))
+    ref["components"] = _components(edges, nv, used)
     return mc, ref
 
 
@@ -446,7 +459,7 @@ def _every_part_sampled(prep, faces) -> bool:
     return bool(hit[prep.comp[np.unique(np.asarray(faces))]].all())
 
 
-def _exact(pts, faces, mc, ref, near_box, prep):
+def _exact(pts, faces, mc, ref, near_box, prep, finer):
     """(points, faces, report): the restricted Delaunay mesh if it has the topology of the
     surface's marching-cubes mesh ``mc`` (:func:`_reference`), else that mesh contracted
     onto the samples (module ``_contract``)."""
@@ -462,16 +475,21 @@ def _exact(pts, faces, mc, ref, near_box, prep):
             method="restricted Delaunay", reference=ref, components=comps, inserted=0,
             embedded=True, certified=ref["unembedded_tunnels"] == 0,
         )  # fmt: skip
-    return _contracted(pts, mc, ref, near_box, prep)
+    return _contracted(pts, mc, ref, near_box, prep, finer)
 
 
-def _contracted(pts, mc, ref, near_box, prep):
+def _contracted(pts, mc, ref, near_box, prep, finer):
     """(points, faces, report): ``mc`` contracted onto the samples ``pts`` (``prep``:
-    :func:`isojax._contract.prepare` of both)."""
+    :func:`isojax._contract.prepare` of both). Where a sample is left in no triangle (too few
+    vertices near it: samples below a third of a voxel apart), marching cubes one step finer,
+    ``finer(r)``, is contracted instead, up to ``_MC_RETRY`` fine cells per voxel edge."""
     from .quality import _components
 
     n = pts.shape[0]
     v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
+    while info["unplaced"] and ref["refine"] < _MC_RETRY:
+        mc, ref, prep = finer(ref["refine"] + 1)
+        v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
     top = _topology(f, len(v), v, near_box)
     comps = _components(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), len(v), np.unique(f))
     certified = bool(

@@ -173,6 +173,25 @@ def test_a_seed_on_a_fin_splits_its_face(monkeypatch):
     assert _contract._split_in(np.array([-1]), P, F, S, 2.0)[0][0] == -1
 
 
+def test_samples_denser_than_marching_cubes_get_a_finer_one(monkeypatch):
+    """Marching cubes with fewer vertices than samples near them (here forced: one fine cell
+    per voxel edge for samples a quarter of a voxel apart) leaves seeds without a vertex of
+    their own; they split faces, and 76 find none. The default mesh then contracts marching
+    cubes one step finer: certified, every sample in a triangle. Control: without that retry,
+    76 samples are in no triangle and the mesh is not certified."""
+    from isojax import delaunay
+
+    monkeypatch.setattr(delaunay, "_MC_REFINE", 1)
+    vol = random_field(24, 0, 2.0)
+    surf = isojax.isosurface(vol, 0.0)
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.02)
+    md = isojax.restricted_delaunay(pd, surf).metadata
+    assert md["reference"]["refine"] == 2 and md["unplaced"] == 0 and md["certified"]
+    monkeypatch.setattr(delaunay, "_MC_RETRY", 1)
+    md = isojax.restricted_delaunay(pd, surf).metadata
+    assert md["reference"]["refine"] == 1 and md["unplaced"] == 76 and not md["certified"]
+
+
 def test_crossing_faces_is_exact():
     """Two triangles that pierce each other are found, two that only share a vertex or an edge
     (at any dihedral short of flat) are not, and a pair folded flat onto each other is."""
