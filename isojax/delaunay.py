@@ -439,11 +439,13 @@ def _reference(surf, inside, n, r=None):
         r = min(_MC_REFINE, max(r + 1, guess))
         mc = marching_cubes(aligned, refine=r, inside=inside)
     f, nv = np.asarray(mc.faces, np.int64), len(mc.vertices)
-    edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    used = np.unique(f)
-    ref = dict(euler=int(used.size - np.unique(edges[:, 0] * nv + edges[:, 1]).size + len(f)))
-    ref.update(refine=r, unembedded_tunnels=int(mc.metadata["unembedded_tunnels"]))
-    ref["components"] = _components(edges, nv, used)
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()  # the half-edges
+    code = np.sort(np.minimum(a, b) * nv + np.maximum(a, b))
+    edges = np.count_nonzero(code[1:] != code[:-1]) + (code.size > 0)
+    used = np.flatnonzero(np.bincount(a, minlength=nv))
+    ref = dict(euler=int(used.size - edges + len(f)), refine=r)
+    ref["unembedded_tunnels"] = int(mc.metadata["unembedded_tunnels"])
+    ref["components"] = _components(np.stack([a, b], axis=1), nv, used)
     return mc, ref
 
 
