@@ -613,8 +613,9 @@ class Prepared(NamedTuple):
     cand: np.ndarray  # (n, k) the k nearest vertices of each seed, nearest first
 
 
-def prepare(vertices, faces, seeds) -> Prepared:
-    """The components of the mesh and the :data:`_CANDIDATES` vertices nearest to each
+def prepare(vertices, faces, seeds, labels=None) -> Prepared:
+    """The components of the mesh (``labels``: scipy's ``connected_components`` of its
+    edges, where the caller has them) and the :data:`_CANDIDATES` vertices nearest to each
     seed, which :func:`contract` starts from."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -622,13 +623,14 @@ def prepare(vertices, faces, seeds) -> Prepared:
 
     V = np.asarray(vertices, np.float64)
     nv = V.shape[0]
-    e = np.asarray(faces, np.int64)[:, [0, 1, 2, 1, 2, 0]].reshape(-1, 2)
-    ncomp, comp = connected_components(
-        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv)), directed=False
-    )
+    if labels is None:
+        e = np.asarray(faces, np.int64)[:, [0, 1, 2, 1, 2, 0]].reshape(-1, 2)
+        g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv))
+        labels = connected_components(g, directed=False)
+    ncomp, comp = labels
     k = min(_CANDIDATES, nv)
     tree = cKDTree(V)
-    cand = tree.query(np.asarray(seeds, np.float64), k=k)[1].reshape(len(seeds), k)
+    cand = tree.query(np.asarray(seeds, np.float64), k=k, workers=-1)[1].reshape(len(seeds), k)
     return Prepared(int(ncomp), comp.astype(np.int64), tree, cand.astype(np.int64))
 
 

@@ -360,8 +360,8 @@ def restricted_delaunay(
     exact = exact and manifold and not refine
 
     def finer(r=None):  # marching cubes (refinement r), its topology, prepared for contraction
-        mc, ref = _reference(surf, inside, n, r)
-        return mc, ref, prepare(mc.vertices, mc.faces, pts)
+        mc, ref, labels = _reference(surf, inside, n, r)
+        return mc, ref, prepare(mc.vertices, mc.faces, pts, labels)
 
     mc, ref, prep = finer() if exact else (None, None, None)
     if exact and not _every_part_sampled(prep, mc.faces):
@@ -421,15 +421,17 @@ def restricted_delaunay(
 
 
 def _reference(surf, inside, n, r=None):
-    """(marching cubes, its topology): :func:`isojax.marching_cubes` of the surface in the
-    samples' (cells') frame, ``r`` fine cells per voxel edge, or by default refined (at most
-    ``_MC_REFINE``) until it has 3 vertices per sample, so that every sample finds a vertex of
-    its own (a seed without one splits a face instead). The vertices grow as the square of the
-    refinement, so the first try after the voxels' is the refinement that square predicts.
-    (Where skimage
-    decides a cube wrongly and no local fix corrects it, ``marching_cubes`` meshes that cube
-    again finer: ``isojax._mc33.refine_cubes``.)"""
-    from .quality import _components, marching_cubes
+    """(marching cubes, its topology, its components' labels): :func:`isojax.marching_cubes`
+    of the surface in the samples' (cells') frame, ``r`` fine cells per voxel edge, or by
+    default refined (at most ``_MC_REFINE``) until it has 3 vertices per sample, so that every
+    sample finds a vertex of its own (a seed without one splits a face instead). The vertices
+    grow as the square of the refinement, so the first try after the voxels' is the refinement
+    that square predicts. (Where skimage decides a cube wrongly and no local fix corrects it,
+    ``marching_cubes`` meshes that cube again finer: ``isojax._mc33.refine_cubes``.)"""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from .quality import marching_cubes
 
     aligned = dataclasses.replace(surf, frame=None)
     search, r = r is None, r or 1
@@ -445,8 +447,9 @@ def _reference(surf, inside, n, r=None):
     used = np.flatnonzero(np.bincount(a, minlength=nv))
     ref = dict(euler=int(used.size - edges + len(f)), refine=r)
     ref["unembedded_tunnels"] = int(mc.metadata["unembedded_tunnels"])
-    ref["components"] = _components(np.stack([a, b], axis=1), nv, used)
-    return mc, ref
+    labels = connected_components(coo_matrix((np.ones(a.size), (a, b)), (nv, nv)), directed=False)
+    ref["components"] = int(np.unique(labels[1][used]).size)
+    return mc, ref, labels
 
 
 def _every_part_sampled(prep, faces) -> bool:
@@ -458,7 +461,8 @@ def _every_part_sampled(prep, faces) -> bool:
     mesh is built and compared, as before.)"""
     hit = np.zeros(prep.ncomp, bool)
     hit[prep.comp[prep.cand[:, 0]]] = True
-    return bool(hit[prep.comp[np.unique(np.asarray(faces))]].all())
+    used = np.bincount(np.asarray(faces).ravel(), minlength=prep.comp.size) > 0
+    return bool(hit[prep.comp[used]].all())
 
 
 def _exact(pts, faces, mc, ref, near_box, prep, finer):
