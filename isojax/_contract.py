@@ -168,7 +168,7 @@ def _compact(grid):
 def _clear(new, old, F, P, seen, scale, grid, fold=_FOLD):
     """The triangles ``new`` (k, 3) are not degenerate and cross neither each other nor a
     live face but the faces ``old``, those they replace (nor fold onto one sharper than
-    ``fold``, a cosine).""
+    ``fold``, a cosine).
 
     Every live face whose box meets a new face's is tested: the grid (:func:`_grid_add`)
     is walked once over the cells of the new faces' common box. ``seen[-1]`` counts the

@@ -85,11 +85,11 @@ _INSIDE = ("below", "above")
 _BUDGET = 4  # refinement inserts at most this many points per sample by default ...
 _MIN_BUDGET = 100_000  # ... or this many, whichever is more
 _MC_REFINE = 3  # the default mesh's marching cubes: at most this many fine cells per voxel edge,
-_MC_RETRY = 6  # ... or this many, where a sample is left in no triangle
+_MC_RETRY = 6  # ... or this many, where it has too few vertices and a sample is in no triangle
 # the default mesh repairs the plain one only where at most this many samples (or this share
 # of them) have restricted triangles that are not one disk, or none: beyond that the repaired
 # mesh has never had the surface's topology (docs/design.md §7), and the Delaunay
-# tetrahedralisation it needs is a third of the CT meshes' time
+# tetrahedralisation it needs was a quarter of headsq's time
 _REPAIR_MIN = 32
 _REPAIR_RATE = 1e-3
 
@@ -486,14 +486,15 @@ def _exact(pts, faces, mc, ref, near_box, prep, finer):
 
 def _contracted(pts, mc, ref, near_box, prep, finer):
     """(points, faces, report): ``mc`` contracted onto the samples ``pts`` (``prep``:
-    :func:`isojax._contract.prepare` of both). Where a sample is left in no triangle (too few
-    vertices near it: samples below a third of a voxel apart), marching cubes one step finer,
-    ``finer(r)``, is contracted instead, up to ``_MC_RETRY`` fine cells per voxel edge."""
+    :func:`isojax._contract.prepare` of both). Where a sample is left in no triangle and
+    ``mc`` has fewer than 3 vertices per sample (samples below a third of a voxel apart),
+    marching cubes one step finer, ``finer(r)``, is contracted instead, up to ``_MC_RETRY``
+    fine cells per voxel edge."""
     from .quality import _components
 
     n = pts.shape[0]
     v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
-    while info["unplaced"] and ref["refine"] < _MC_RETRY:
+    while info["unplaced"] and ref["refine"] < _MC_RETRY and len(mc.vertices) < 3 * n:
         mc, ref, prep = finer(ref["refine"] + 1)
         v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
     top = _topology(f, len(v), v, near_box)
