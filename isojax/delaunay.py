@@ -84,6 +84,7 @@ _ON_SURFACE = 1e-3  # |F - c| allowed for a sample, relative to its cell's value
 _INSIDE = ("below", "above")
 _BUDGET = 4  # refinement inserts at most this many points per sample by default ...
 _MIN_BUDGET = 100_000  # ... or this many, whichever is more
+_PER_SAMPLE = 2  # marching cubes vertices per sample the default mesh refines to (docs §7)
 _MC_REFINE = 3  # the default mesh's marching cubes: at most this many fine cells per voxel edge,
 _MC_RETRY = 6  # ... or this many, where it has too few vertices and a sample is in no triangle
 # the default mesh repairs the plain one only where at most this many samples (or this share
@@ -423,7 +424,7 @@ def restricted_delaunay(
 def _reference(surf, inside, n, r=None):
     """(marching cubes, its topology, its components' labels): :func:`isojax.marching_cubes`
     of the surface in the samples' (cells') frame, ``r`` fine cells per voxel edge, or by
-    default refined (at most ``_MC_REFINE``) until it has 3 vertices per sample, so that every
+    default refined (at most ``_MC_REFINE``) until it has 2 vertices per sample, so that every
     sample finds a vertex of its own (a seed without one splits a face instead). The vertices
     grow as the square of the refinement, so the first try after the voxels' is the refinement
     that square predicts. (Where skimage decides a cube wrongly and no local fix corrects it,
@@ -436,8 +437,8 @@ def _reference(surf, inside, n, r=None):
     aligned = dataclasses.replace(surf, frame=None)
     search, r = r is None, r or 1
     mc = marching_cubes(aligned, refine=r, inside=inside)
-    while search and r < _MC_REFINE and len(mc.vertices) < 3 * n:
-        guess = int(np.sqrt(3 * n / max(len(mc.vertices), 1)) * r) if r == 1 else 0
+    while search and r < _MC_REFINE and len(mc.vertices) < _PER_SAMPLE * n:
+        guess = int(np.sqrt(_PER_SAMPLE * n / max(len(mc.vertices), 1)) * r) if r == 1 else 0
         r = min(_MC_REFINE, max(r + 1, guess))
         mc = marching_cubes(aligned, refine=r, inside=inside)
     f, nv = np.asarray(mc.faces, np.int64), len(mc.vertices)
@@ -487,14 +488,14 @@ def _exact(pts, faces, mc, ref, near_box, prep, finer):
 def _contracted(pts, mc, ref, near_box, prep, finer):
     """(points, faces, report): ``mc`` contracted onto the samples ``pts`` (``prep``:
     :func:`isojax._contract.prepare` of both). Where a sample is left in no triangle and
-    ``mc`` has fewer than 3 vertices per sample (samples below a third of a voxel apart),
+    ``mc`` has fewer than 2 vertices per sample (samples below a third of a voxel apart),
     marching cubes one step finer, ``finer(r)``, is contracted instead, up to ``_MC_RETRY``
     fine cells per voxel edge."""
     from .quality import _components
 
     n = pts.shape[0]
     v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
-    while info["unplaced"] and ref["refine"] < _MC_RETRY and len(mc.vertices) < 3 * n:
+    while info["unplaced"] and ref["refine"] < _MC_RETRY and len(mc.vertices) < _PER_SAMPLE * n:
         mc, ref, prep = finer(ref["refine"] + 1)
         v, f, info = contract(mc.vertices, mc.faces, pts, prepared=prep)
     top = _topology(f, len(v), v, near_box)
