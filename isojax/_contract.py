@@ -613,21 +613,26 @@ class Prepared(NamedTuple):
     cand: np.ndarray  # (n, k) the k nearest vertices of each seed, nearest first
 
 
-def prepare(vertices, faces, seeds, labels=None) -> Prepared:
-    """The components of the mesh (``labels``: scipy's ``connected_components`` of its
-    edges, where the caller has them) and the :data:`_CANDIDATES` vertices nearest to each
-    seed, which :func:`contract` starts from."""
+def components(faces, nv: int):
+    """(count, label per vertex) of the connected components of a mesh's ``nv`` vertices
+    (an unused vertex is a component of its own)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(faces, np.int64)
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+    return connected_components(coo_matrix((np.ones(a.size), (a, b)), (nv, nv)), directed=False)
+
+
+def prepare(vertices, faces, seeds, labels=None) -> Prepared:
+    """The components of the mesh (``labels``: :func:`components`, where the caller has
+    them) and the :data:`_CANDIDATES` vertices nearest to each seed, which :func:`contract`
+    starts from."""
     from scipy.spatial import cKDTree
 
     V = np.asarray(vertices, np.float64)
     nv = V.shape[0]
-    if labels is None:
-        e = np.asarray(faces, np.int64)[:, [0, 1, 2, 1, 2, 0]].reshape(-1, 2)
-        g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv))
-        labels = connected_components(g, directed=False)
-    ncomp, comp = labels
+    ncomp, comp = components(faces, nv) if labels is None else labels
     k = min(_CANDIDATES, nv)
     tree = cKDTree(V)
     cand = tree.query(np.asarray(seeds, np.float64), k=k, workers=-1)[1].reshape(len(seeds), k)

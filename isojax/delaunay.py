@@ -65,7 +65,7 @@ from scipy.spatial import cKDTree
 from . import _facetmerge, _frame, _manifold, _repair
 from . import _kernels as K
 from . import _refine as _R
-from ._contract import contract, prepare
+from ._contract import components, contract, prepare
 from ._kdpack import flatten
 from ._rdt import facets as _facets
 from ._validate import check_inside, check_surface, ram_bytes
@@ -429,9 +429,6 @@ def _reference(surf, inside, n, r=None):
     grow as the square of the refinement, so the first try after the voxels' is the refinement
     that square predicts. (Where skimage decides a cube wrongly and no local fix corrects it,
     ``marching_cubes`` meshes that cube again finer: ``isojax._mc33.refine_cubes``.)"""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     from .quality import marching_cubes
 
     aligned = dataclasses.replace(surf, frame=None)
@@ -442,13 +439,10 @@ def _reference(surf, inside, n, r=None):
         r = min(_MC_REFINE, max(r + 1, guess))
         mc = marching_cubes(aligned, refine=r, inside=inside)
     f, nv = np.asarray(mc.faces, np.int64), len(mc.vertices)
-    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()  # the half-edges
-    code = np.sort(np.minimum(a, b) * nv + np.maximum(a, b))
-    edges = np.count_nonzero(code[1:] != code[:-1]) + (code.size > 0)
-    used = np.flatnonzero(np.bincount(a, minlength=nv))
-    ref = dict(euler=int(used.size - edges + len(f)), refine=r)
+    used = np.flatnonzero(np.bincount(f.ravel(), minlength=nv))
+    ref = dict(euler=int(used.size - len(_edge_counts(f, nv)[0]) + len(f)), refine=r)
     ref["unembedded_tunnels"] = int(mc.metadata["unembedded_tunnels"])
-    labels = connected_components(coo_matrix((np.ones(a.size), (a, b)), (nv, nv)), directed=False)
+    labels = components(f, nv)
     ref["components"] = int(np.unique(labels[1][used]).size)
     return mc, ref, labels
 
@@ -716,9 +710,17 @@ def _first_smallest(faces: np.ndarray) -> np.ndarray:
     return np.take_along_axis(faces, (k + np.arange(3)) % 3, axis=1)
 
 
+def _edge_counts(faces: np.ndarray, n: int):
+    """Each edge of ``faces`` once, as ``a * n + b`` (``a < b``), sorted, and the number of
+    faces it is in (a sort: numpy's ``unique`` is 3 times slower on marching cubes' meshes)."""
+    a, b = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    code = np.sort(np.minimum(a, b) * n + np.maximum(a, b))
+    start = np.flatnonzero(np.diff(code, prepend=code[:1] - 1))  # where each edge begins
+    return code[start], np.diff(np.append(start, code.size))
+
+
 def _topology(faces: np.ndarray, n: int, pts: np.ndarray, near_box) -> dict:
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    code, mult = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    code, mult = _edge_counts(np.asarray(faces, np.int64), n)
     boundary = np.stack([code[mult == 1] // n, code[mult == 1] % n], axis=1)
     mid = pts[boundary].mean(axis=1) if boundary.size else np.zeros((0, 3))
     # the surface ends on the volume's box: edges there are the surface's own boundary

@@ -104,8 +104,8 @@ def test_a_plain_mesh_with_few_defects_is_still_repaired(monkeypatch):
     assert topology(np.asarray(mesh.faces), len(mesh.vertices)) == isojax.surface_topology(vol, 0)
     monkeypatch.setattr(delaunay, "_REPAIR_MIN", 0)
     monkeypatch.setattr(delaunay, "_REPAIR_RATE", 0.0)
-    pd2 = isojax.restricted_delaunay(pd, surf)
-    assert pd2.metadata["method"] == "contracted marching cubes"
+    contracted = isojax.restricted_delaunay(pd, surf)
+    assert contracted.metadata["method"] == "contracted marching cubes"
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
