@@ -25,7 +25,9 @@ same samples with the surface's topology instead:
    triangle may cross another, turn over or fold over a neighbour (exact segment-triangle
    tests against every face whose box meets its own, from a grid of the faces' boxes). A
    vertex that cannot be collapsed is kept: an *extra*
-   vertex, a surface point like the samples.
+   vertex, a surface point like the samples. On large meshes the regions are collapsed in
+   slabs of space on all cores, every other slab at a time, so that no two touch the same
+   face (:func:`_slab_pass`); the result does not depend on the number of cores.
 4. **Flips.** An edge is flipped where that raises the smallest angle of its two triangles
    (Lawson's rule, which in the plane gives the Delaunay triangulation; each flip raises
    the sorted angle list, so flipping ends), the new pair is flat (normals within 30
@@ -71,6 +73,9 @@ _FOLD = -0.99  # cos of the sharpest dihedral the contraction makes between two 
 _FLAT = np.cos(np.radians(30.0))  # flips only in quads flat to 30 degrees
 _CANDIDATES = 8  # nearest mesh vertices tried as a sample's root
 _SWEEP = 4.0  # block edge of the contraction's sweep, in grid cells (2 median edges each)
+_PARALLEL_MIN = 20_000  # mesh vertices from which the collapses run in slabs (_slab_pass)
+_SLAB = 16  # grid cells per slab of the parallel collapses
+_SLAB_NODES = 12  # grid nodes a slab may add per vertex it collapses
 
 
 # --------------------------------------------------------------------------- embedding
@@ -376,7 +381,8 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     """Steps 2-4 (module docstring) on the mesh (P, F), in place; see :func:`contract`.
 
     ``frozen`` vertices are not moved, collapsed, collapsed into nor flipped around.
-    Returns (root per seed or -1, live vertices, live faces, flips).
+    Returns (root per seed or -1, live vertices, live faces, flips, vertices tried in the
+    parallel slabs of :func:`_slab_pass` over both phases).
     """
     nv = P.shape[0]
     nf = F.shape[0]
@@ -384,8 +390,6 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
     grid = _new_grid(F, P, lo, g, dims)
     seen = np.zeros(nf + 1, np.int64)
-    stamp = np.zeros(nv, np.int64)
-    sq = 0
 
     # step 2: each sample moves its root vertex onto itself (the first candidate that can)
     ns = seeds.shape[0]
@@ -433,87 +437,248 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
 
     # step 3, and the second try of step 4: collapses
     nflip = 0
+    nslab = 0
     for phase in range(2):
         if phase == 1:
             nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)
             nflip += nf_
             vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
-        for it in range(nv):
-            if it % 65536 == 0:
-                grid = _compact(grid)
-            a = order[it]
-            if isroot[a] or not valive[a] or frozen[a] or ncomp[comp[a]] <= 4:
-                continue
-            # targets: the Dijkstra parent's representative; then (phase 1) every neighbour in
-            # the same region (those of other regions too: 25-30 % fewer extras on the CT
-            # scans, but TetGen's -pq then fails on the bunny and the pelvis; docs/design.md §7)
-            sq += 1
-            tl = []
-            if phase == 0:
-                t = par[a]
-                while not valive[t]:
-                    t = par[t]
-                tl.append(t)
-            else:
-                for b in _ring(a, F, falive, vhead, vf, vn, stamp, sq):
-                    if b != a and lab[b] == lab[a]:
-                        tl.append(b)
-            for t in tl:
-                if frozen[t]:
-                    continue
-                sq += 1
-                _ring(t, F, falive, vhead, vf, vn, stamp, sq)  # stamps its vertices
-                if stamp[a] != sq:
-                    continue  # not adjacent
-                tmark = sq
-                sq += 1
-                fl = _faces_of(a, F, falive, vhead, vf, vn)
-                common = 0
-                nshared = 0
-                for fi in fl:
-                    if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
-                        nshared += 1
-                    for c in range(3):
-                        b = F[fi, c]
-                        if b != a and b != t and stamp[b] == tmark:
-                            stamp[b] = sq
-                            common += 1
-                if common != 2 or nshared != 2:
-                    continue  # the link condition
-                new = np.empty((len(fl) - 2, 3), np.int64)
-                ok = True
-                m = 0
-                for fi in fl:
-                    if not (F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t):
-                        n0 = _normal(P, F[fi, 0], F[fi, 1], F[fi, 2])
-                        for c in range(3):
-                            new[m, c] = t if F[fi, c] == a else F[fi, c]
-                        n1 = _normal(P, new[m, 0], new[m, 1], new[m, 2])
-                        if _dot(n0, n1) <= 0.0:
-                            ok = False  # the triangle would turn over
-                        m += 1
-                if not ok:
-                    continue
-                if not _clear(new, fl, F, P, seen, scale, grid):
-                    continue
-                for fi in fl:
-                    if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
-                        falive[fi] = False
-                        _grid_drop(fi, grid)
-                    else:
-                        for c in range(3):
-                            if F[fi, c] == a:
-                                F[fi, c] = t
-                        grid = _grid_add(fi, F, P, grid)
-                vn[vtail[t]] = vhead[a]
-                vtail[t] = vtail[a]
-                valive[a] = False
-                par[a] = t
-                ncomp[comp[a]] -= 1
-                break
+        todo = order
+        if nv >= _PARALLEL_MIN:
+            done = np.zeros(nv, np.bool_)
+            for parity in range(2):
+                grid = _slab_pass(parity, order, done, phase, P, F, falive, frozen, isroot,
+                                  valive, par, lab, roots.shape[0], comp, ncomp, vhead, vtail,
+                                  vf, vn, scale, grid)  # fmt: skip
+            todo = order[~done[order]]
+            nslab += nv - todo.shape[0]
+        grid = _collapse(todo, phase, P, F, falive, frozen, isroot, valive, par, lab, comp,
+                         ncomp, vhead, vtail, vf, vn, seen, scale, grid, -1)[1]  # fmt: skip
     nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)
     nflip += nf_
-    return root, valive, falive, nflip
+    return root, valive, falive, nflip, nslab
+
+
+@numba.njit(cache=True)
+def _collapse(todo, phase, P, F, falive, frozen, isroot, valive, par, lab, comp, ncomp, vhead,
+              vtail, vf, vn, seen, scale, grid, node_end):  # fmt: skip
+    """The collapses of the vertices ``todo``, in order: step 3's into the Dijkstra parent
+    (``phase`` 0), or step 4's second try into every neighbour in the same region (1).
+
+    ``node_end`` < 0: the grid's nodes grow as needed and are compacted now and then.
+    Otherwise (a slab of :func:`_slab_pass`) they must stay below ``node_end``: the
+    collapses stop before one that would pass it. Returns (vertices done, grid).
+    """
+    stamp = np.zeros(P.shape[0], np.int64)
+    sq = 0
+    for it in range(todo.shape[0]):
+        if node_end < 0 and it % 65536 == 0:
+            grid = _compact(grid)
+        a = todo[it]
+        if isroot[a] or not valive[a] or frozen[a] or ncomp[comp[a]] <= 4:
+            continue
+        # targets: the Dijkstra parent's representative; then (phase 1) every neighbour in
+        # the same region (those of other regions too: 25-30 % fewer extras on the CT
+        # scans, but TetGen's -pq then fails on the bunny and the pelvis; docs/design.md §7)
+        sq += 1
+        tl = []
+        if phase == 0:
+            t = par[a]
+            while not valive[t]:
+                t = par[t]
+            tl.append(t)
+        else:
+            for b in _ring(a, F, falive, vhead, vf, vn, stamp, sq):
+                if b != a and lab[b] == lab[a]:
+                    tl.append(b)
+        for t in tl:
+            if frozen[t]:
+                continue
+            sq += 1
+            _ring(t, F, falive, vhead, vf, vn, stamp, sq)  # stamps its vertices
+            if stamp[a] != sq:
+                continue  # not adjacent
+            tmark = sq
+            sq += 1
+            fl = _faces_of(a, F, falive, vhead, vf, vn)
+            common = 0
+            nshared = 0
+            for fi in fl:
+                if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
+                    nshared += 1
+                for c in range(3):
+                    b = F[fi, c]
+                    if b != a and b != t and stamp[b] == tmark:
+                        stamp[b] = sq
+                        common += 1
+            if common != 2 or nshared != 2:
+                continue  # the link condition
+            new = np.empty((len(fl) - 2, 3), np.int64)
+            ok = True
+            m = 0
+            for fi in fl:
+                if not (F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t):
+                    n0 = _normal(P, F[fi, 0], F[fi, 1], F[fi, 2])
+                    for c in range(3):
+                        new[m, c] = t if F[fi, c] == a else F[fi, c]
+                    n1 = _normal(P, new[m, 0], new[m, 1], new[m, 2])
+                    if _dot(n0, n1) <= 0.0:
+                        ok = False  # the triangle would turn over
+                    m += 1
+            if not ok:
+                continue
+            if node_end >= 0:  # the grid nodes this collapse would add
+                need = 0
+                for m in range(new.shape[0]):
+                    b = _box(P, new[m], 0.0)
+                    i0, j0, k0, i1, j1, k1 = _cells(b, grid[0], grid[1], grid[2])
+                    need += (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
+                if grid[9][0] + need > node_end:
+                    return it, grid
+            if not _clear(new, fl, F, P, seen, scale, grid):
+                continue
+            for fi in fl:
+                if F[fi, 0] == t or F[fi, 1] == t or F[fi, 2] == t:
+                    falive[fi] = False
+                    _grid_drop(fi, grid)
+                else:
+                    for c in range(3):
+                        if F[fi, c] == a:
+                            F[fi, c] = t
+                    grid = _grid_add(fi, F, P, grid)
+            vn[vtail[t]] = vhead[a]
+            vtail[t] = vtail[a]
+            valive[a] = False
+            par[a] = t
+            ncomp[comp[a]] -= 1
+            break
+    return todo.shape[0], grid
+
+
+@numba.njit(cache=True)
+def _slab_pass(parity, order, done, phase, P, F, falive, frozen, isroot, valive, par, lab,
+               nreg, comp, ncomp, vhead, vtail, vf, vn, scale, grid):  # fmt: skip
+    """:func:`_collapse` of the regions of every other slab of space, the slabs in parallel.
+
+    Space is cut across its longest axis into slabs of ``_SLAB`` grid cells. A region belongs
+    to the slab of its box's low end, its box being that of the live faces on its vertices.
+    That box bounds every face its collapses make, remove or test (:func:`_clear`) until its
+    neighbours' collapses change those faces; they are all in the same pass, so every face a
+    slab's collapses touch lies within that slab and the next. A region whose box reaches
+    further, or whose component has fewer than 5 roots and other regions in other slabs (the
+    link condition's count of the component's vertices), waits for the sequential pass.
+    Slabs two apart then touch disjoint faces and grid cells: each gets its own stamps, its
+    own marks and its own run of grid nodes. The result depends neither on the threads nor
+    their timing. Marks the vertices done in ``done``; returns the grid.
+    """
+    lo, g, dims = grid[0], grid[1], grid[2]
+    ax = np.argmax(dims)
+    bmin = np.full(nreg, np.inf)
+    bmax = np.full(nreg, -np.inf)
+    for fi in range(F.shape[0]):
+        if not falive[fi]:
+            continue
+        x0 = min(P[F[fi, 0], ax], P[F[fi, 1], ax], P[F[fi, 2], ax])
+        x1 = max(P[F[fi, 0], ax], P[F[fi, 1], ax], P[F[fi, 2], ax])
+        for c in range(3):
+            r = lab[F[fi, c]]
+            bmin[r] = min(bmin[r], x0)
+            bmax[r] = max(bmax[r], x1)
+    nslab = dims[ax] // _SLAB + 1
+    half = _SLAB - 1
+    slab = np.full(nreg, -1, np.int64)
+    for r in range(nreg):
+        if bmin[r] > bmax[r]:
+            continue
+        c0 = max(0, int(np.floor((bmin[r] - lo[ax]) / g)) - 1)
+        c1 = int(np.floor((bmax[r] - lo[ax]) / g)) + 1
+        s = c0 // _SLAB
+        if c1 <= (s + 1) * _SLAB - 1 + half:
+            slab[r] = s
+    # a component with few roots: all its regions in one slab, or none in parallel
+    ncomps = comp.max() + 1
+    nroot = np.zeros(ncomps, np.int64)
+    smin = np.full(ncomps, nslab, np.int64)
+    smax = np.full(ncomps, -1, np.int64)
+    rcomp = np.full(nreg, -1, np.int64)
+    for a in range(P.shape[0]):
+        if isroot[a]:
+            nroot[comp[a]] += 1
+        r = lab[a]
+        if r >= 0 and rcomp[r] < 0:
+            rcomp[r] = comp[a]
+    for r in range(nreg):
+        c = rcomp[r]
+        if c < 0:
+            continue
+        s = slab[r] if slab[r] >= 0 else nslab  # an ineligible region splits its component
+        smin[c] = min(smin[c], s)
+        smax[c] = max(smax[c], s)
+    for r in range(nreg):
+        c = rcomp[r]
+        if slab[r] >= 0 and nroot[c] < 5 and smin[c] != smax[c]:
+            slab[r] = -1
+    # the vertices of each slab of this parity, in order
+    cnt = np.zeros(nslab + 1, np.int64)
+    for a in order:
+        s = slab[lab[a]] if lab[a] >= 0 else -1
+        if s >= 0 and s % 2 == parity and not done[a]:
+            cnt[s + 1] += 1
+    ptr = np.cumsum(cnt)
+    lists = np.empty(ptr[-1], np.int64)
+    fill = ptr[:-1].copy()
+    for a in order:
+        s = slab[lab[a]] if lab[a] >= 0 else -1
+        if s >= 0 and s % 2 == parity and not done[a]:
+            lists[fill[s]] = a
+            fill[s] += 1
+    # a run of grid nodes per slab
+    lo_, g_, dims_, head, nface, nnext, nver, fver, fbox, used = grid
+    start = np.empty(nslab, np.int64)
+    end = np.empty(nslab, np.int64)
+    u = used[0]
+    for s in range(nslab):
+        start[s] = u
+        u += _SLAB_NODES * (ptr[s + 1] - ptr[s]) + 1024
+        end[s] = u
+    if u > nface.shape[0]:
+        grow = u - nface.shape[0]
+        nface = np.concatenate((nface, np.empty(grow, np.int64)))
+        nnext = np.concatenate((nnext, np.empty(grow, np.int64)))
+        nver = np.concatenate((nver, np.empty(grow, np.int64)))
+    upto = _collapse_slabs(ptr, lists, start, end, phase, P, F, falive, frozen, isroot, valive,
+                           par, lab, comp, ncomp, vhead, vtail, vf, vn, scale, head, nface,
+                           nnext, nver, fver, fbox, lo_, g_, dims_)  # fmt: skip
+    for s in range(nslab):
+        for i in range(ptr[s], ptr[s] + upto[s]):
+            done[lists[i]] = True
+    # the component counts again (the slabs' decrements of a shared one may race)
+    ncomp[:] = 0
+    for a in range(P.shape[0]):
+        if valive[a]:
+            ncomp[comp[a]] += 1
+    used[0] = u
+    return lo_, g_, dims_, head, nface, nnext, nver, fver, fbox, used
+
+
+@numba.njit(cache=True, parallel=True)
+def _collapse_slabs(ptr, lists, start, end, phase, P, F, falive, frozen, isroot, valive, par,
+                    lab, comp, ncomp, vhead, vtail, vf, vn, scale, head, nface, nnext, nver,
+                    fver, fbox, lo, g, dims):  # fmt: skip
+    """:func:`_collapse` of each slab's vertices ``lists[ptr[s]:ptr[s + 1]]``, the slabs in
+    parallel, slab ``s`` adding grid nodes from ``start[s]`` below ``end[s]``. Returns the
+    vertices each did."""
+    nslab = ptr.shape[0] - 1
+    upto = np.zeros(nslab, np.int64)
+    for s in numba.prange(nslab):
+        if ptr[s + 1] == ptr[s]:
+            continue
+        grid = (lo, g, dims, head, nface, nnext, nver, fver, fbox, np.array([start[s]]))
+        seen = np.zeros(F.shape[0] + 1, np.int64)
+        upto[s] = _collapse(lists[ptr[s]:ptr[s + 1]], phase, P, F, falive, frozen, isroot,
+                            valive, par, lab, comp, ncomp, vhead, vtail, vf, vn, seen, scale,
+                            grid, end[s])[0]  # fmt: skip
+    return upto
 
 
 @numba.njit(cache=True)
@@ -660,9 +825,10 @@ def contract(
     (mesh vertices kept); faces oriented as the input's. A seed that found no root of its own
     splits the nearest face that takes it without a crossing (a stellar subdivision: same
     topology); one that finds none is an isolated vertex. ``info``: ``extras``, ``unplaced``
-    (seeds in no triangle), ``flips``,
-    ``rounds``, ``frozen`` (mesh vertices frozen), ``components`` of the input and
-    ``embedded`` (no face crosses another: the last test found none).
+    (seeds in no triangle), ``flips``, ``rounds``, ``frozen`` (mesh vertices frozen),
+    ``components`` of the input, ``embedded`` (no face crosses another: the last test found
+    none) and ``slab_share`` (the share of the last round's collapse tries made in parallel
+    slabs of space, :func:`_slab_pass`; 0 below ``_PARALLEL_MIN`` mesh vertices).
     """
     V = np.array(vertices, np.float64)
     F0 = np.array(faces, np.int64)
@@ -674,7 +840,7 @@ def contract(
     frozen = np.zeros(nv, bool)
     for rnd in range(rounds + 1):
         P, F = V.copy(), F0.copy()
-        root, valive, falive, flips = _run(P, F, cand, S, comp, frozen, scale, lo, g, dims)
+        root, valive, falive, flips, nslab = _run(P, F, cand, S, comp, frozen, scale, lo, g, dims)
         F = F[falive]
         root, P, F = _split_in(root, P, F, S, scale)
         if len(P) > nv:  # seeds split into faces: flip around them
@@ -705,6 +871,7 @@ def contract(
         frozen=int(frozen.sum()),
         components=int(ncomp),
         embedded=not bad.any(),
+        slab_share=nslab / (2 * nv),
     )
     return out_v, index[F], info
 

@@ -312,3 +312,27 @@ def test_an_unsampled_blob_skips_the_restricted_delaunay_mesh(monkeypatch):
     assert mesh.is_watertight and topology(np.asarray(mesh.faces), len(mesh.vertices)) == (2, 4)
     with pytest.raises(AssertionError, match="built the restricted Delaunay"):
         isojax.restricted_delaunay(sampled, surf)
+
+
+def test_the_parallel_slabs_give_one_mesh_on_any_number_of_threads():
+    """headsq closed at 500.5, r = 0.012, contracted with 1 and with 2 threads: almost every
+    collapse is tried in the parallel slabs (``_slab_pass``), and the two meshes are the same
+    bit for bit, embedded and of the exact topology. (Slabs that shared a face would race:
+    their result would depend on the threads' timing.)"""
+    from isojax._jit import numba
+
+    vol, surf = headsq_closed()
+    pd, _ = isojax.poisson_disk(jax.random.key(0), surf, radius=0.012)
+    mc = isojax.marching_cubes(surf, refine=1, inside=surf.inside)
+    out = []
+    threads = numba.get_num_threads()
+    try:
+        for k in (1, 2):
+            numba.set_num_threads(min(k, numba.config.NUMBA_NUM_THREADS))
+            out.append(contract(mc.vertices, mc.faces, pd.points))
+    finally:
+        numba.set_num_threads(threads)
+    (v1, f1, i1), (v2, f2, i2) = out
+    assert np.array_equal(v1, v2) and np.array_equal(f1, f2) and i1 == i2
+    assert i1["slab_share"] > 0.9 and i1["embedded"] and i1["unplaced"] == 0
+    assert topology(f1, len(v1)) == isojax.surface_topology(vol, 500.5)
