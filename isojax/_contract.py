@@ -55,7 +55,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._embed import _OVERLAP, _box, _dot, _min_angle, _normal, _pt, _sub, crossing_faces
-from ._facegrid import _FOLD, _cells, _clear, _compact, _grid_add, _grid_drop, _new_grid
+from ._facegrid import _FOLD, _cells, _clear, _compact, _grid_add, _grid_drop, _new_grid, _room
 from ._jit import numba
 
 _FLAT = np.cos(np.radians(30.0))  # flips only in quads flat to 30 degrees
@@ -465,11 +465,7 @@ def _slab_pass(parity, order, done, phase, P, F, falive, frozen, isroot, valive,
         start[s] = u
         u += _SLAB_NODES * (ptr[s + 1] - ptr[s]) + 1024
         end[s] = u
-    if u > nface.shape[0]:
-        grow = u - nface.shape[0]
-        nface = np.concatenate((nface, np.empty(grow, np.int64)))
-        nnext = np.concatenate((nnext, np.empty(grow, np.int64)))
-        nver = np.concatenate((nver, np.empty(grow, np.int64)))
+    nface, nnext, nver = _room(nface, nnext, nver, u)
     upto = _collapse_slabs(ptr, lists, start, end, phase, P, F, falive, frozen, isroot, valive,
                            par, lab, comp, ncomp, vhead, vtail, vf, vn, scale, head, nface,
                            nnext, nver, fver, fbox, lo_, g_, dims_)  # fmt: skip

@@ -49,15 +49,24 @@ def _grid_add(fi, F, P, grid):
                 c = (i * dims[1] + j) * dims[2] + k
                 u = used[0]
                 if u == nface.shape[0]:
-                    nface = np.concatenate((nface, np.empty(u, np.int64)))
-                    nnext = np.concatenate((nnext, np.empty(u, np.int64)))
-                    nver = np.concatenate((nver, np.empty(u, np.int64)))
+                    nface, nnext, nver = _room(nface, nnext, nver, 2 * u)
                 nface[u] = fi
                 nver[u] = fver[fi]
                 nnext[u] = head[c]
                 head[c] = u
                 used[0] = u + 1
     return lo, g, dims, head, nface, nnext, nver, fver, fbox, used
+
+
+@numba.njit(cache=True)
+def _room(nface, nnext, nver, size):
+    """The grid's node arrays with room for ``size`` nodes (the same arrays if they have it)."""
+    grow = size - nface.shape[0]
+    if grow <= 0:
+        return nface, nnext, nver
+    extra = np.empty(grow, np.int64)
+    return (np.concatenate((nface, extra)), np.concatenate((nnext, extra)),
+            np.concatenate((nver, extra)))  # fmt: skip
 
 
 @numba.njit(cache=True)
