@@ -54,11 +54,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._embed import _OVERLAP, _box, _dot, _min_angle, _normal, _pt, _sub, crossing_faces
+from ._embed import _OVERLAP, _box, _dot, _normal, _pt, _sub, crossing_faces
 from ._facegrid import _FOLD, _cells, _clear, _compact, _grid_add, _grid_drop, _new_grid, _room
+from ._flip import _flips, _reflip, _vertex_faces
 from ._jit import numba
 
-_FLAT = np.cos(np.radians(30.0))  # flips only in quads flat to 30 degrees
 _CANDIDATES = 8  # nearest mesh vertices tried as a sample's root
 _SWEEP = 4.0  # block edge of the contraction's sweep, in grid cells (2 median edges each)
 _PARALLEL_MIN = 20_000  # mesh vertices from which the collapses run in slabs (_slab_pass)
@@ -125,29 +125,6 @@ def _regions(P, ptr, nbr, roots):
 
 
 @numba.njit(cache=True)
-def _vertex_faces(F, falive, nv):
-    """Linked lists of each vertex's live faces: head, tail, face, next, [nodes used]."""
-    vhead = np.full(nv, -1, np.int64)
-    vtail = np.full(nv, -1, np.int64)
-    vf = np.empty(7 * F.shape[0], np.int64)  # room for the flips' new incidences
-    vn = np.full(7 * F.shape[0], -1, np.int64)
-    k = 0
-    for i in range(F.shape[0]):
-        if not falive[i]:
-            continue
-        for c in range(3):
-            a = F[i, c]
-            vf[k] = i
-            if vhead[a] < 0:
-                vhead[a] = k
-            else:
-                vn[vtail[a]] = k
-            vtail[a] = k
-            k += 1
-    return vhead, vtail, vf, vn, np.array([k])
-
-
-@numba.njit(cache=True)
 def _ring(a, F, falive, vhead, vf, vn, stamp, sq):
     """The vertices of ``a``'s live faces (``a`` included), each once."""
     out = []
@@ -210,7 +187,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     nv = P.shape[0]
     nf = F.shape[0]
     falive = np.ones(nf, np.bool_)
-    vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
+    vhead, vtail, vf, vn = _vertex_faces(F, falive, nv)
     grid = _new_grid(F, P, lo, g, dims)
     seen = np.zeros(nf + 1, np.int64)
 
@@ -263,9 +240,9 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
     nslab = 0
     for phase in range(2):
         if phase == 1:
-            nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)
+            nf_, grid = _flips(P, F, falive, frozen, vhead, vf, vn, seen, scale, grid)
             nflip += nf_
-            vhead, vtail, vf, vn, used = _vertex_faces(F, falive, nv)
+            vhead, vtail, vf, vn = _vertex_faces(F, falive, nv)
         todo = order
         if nv >= _PARALLEL_MIN:
             done = np.zeros(nv, np.bool_)
@@ -277,7 +254,7 @@ def _run(P, F, cand, seeds, comp, frozen, scale, lo, g, dims):
             nslab += nv - todo.shape[0]
         grid = _collapse(todo, phase, P, F, falive, frozen, isroot, valive, par, lab, comp,
                          ncomp, vhead, vtail, vf, vn, seen, scale, grid, -1)[1]  # fmt: skip
-    nf_, grid = _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)
+    nf_, grid = _flips(P, F, falive, frozen, vhead, vf, vn, seen, scale, grid)
     nflip += nf_
     return root, valive, falive, nflip, nslab
 
@@ -499,94 +476,6 @@ def _collapse_slabs(ptr, lists, start, end, phase, P, F, falive, frozen, isroot,
                             valive, par, lab, comp, ncomp, vhead, vtail, vf, vn, seen, scale,
                             grid, end[s])[0]  # fmt: skip
     return upto
-
-
-@numba.njit(cache=True)
-def _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid):
-    """The flips of step 4 on the live faces, in place. The vertex-face lists gain the
-    new incidences but keep stale ones (rebuild them before collapsing)."""
-    nv = P.shape[0]
-    he = dict()
-    for i in range(F.shape[0]):
-        if falive[i]:
-            for k in range(3):
-                he[F[i, (k + 1) % 3] * nv + F[i, (k + 2) % 3]] = i
-    stack = []
-    for key in he:
-        a, b = key // nv, key % nv
-        if a < b:
-            stack.append((a, b))
-    nflip = 0
-    new = np.empty((2, 3), np.int64)
-    old = np.empty(2, np.int64)
-    while len(stack) > 0:
-        a, b = stack.pop()
-        ka, kb = a * nv + b, b * nv + a
-        if ka not in he or kb not in he:
-            continue
-        fi, gi = he[ka], he[kb]
-        c = F[fi, 0] + F[fi, 1] + F[fi, 2] - a - b
-        d = F[gi, 0] + F[gi, 1] + F[gi, 2] - a - b
-        if c == d or (c * nv + d) in he or (d * nv + c) in he:
-            continue
-        if frozen[a] or frozen[b] or frozen[c] or frozen[d]:
-            continue
-        if (
-            min(_min_angle(P, c, a, d), _min_angle(P, d, b, c))
-            <= min(_min_angle(P, c, a, b), _min_angle(P, d, b, a)) + 1e-12
-        ):
-            continue  # the flip must raise the pair's smallest angle
-        nf0 = _normal(P, c, a, b)
-        ng0 = _normal(P, d, b, a)
-        n1 = _normal(P, c, a, d)
-        n2 = _normal(P, d, b, c)
-        no = (nf0[0] + ng0[0], nf0[1] + ng0[1], nf0[2] + ng0[2])  # the old pair's normal
-        if (_dot(n1, n2) < _FLAT * np.sqrt(_dot(n1, n1) * _dot(n2, n2))
-                or _dot(n1, no) <= 0.0 or _dot(n2, no) <= 0.0):  # fmt: skip
-            continue  # the new pair must be flat (the old one may fold: a sliver's normal)
-        new[0, 0], new[0, 1], new[0, 2] = c, a, d
-        new[1, 0], new[1, 1], new[1, 2] = d, b, c
-        old[0], old[1] = fi, gi
-        if not _clear(new, old, F, P, seen, scale, grid):
-            continue
-        F[fi, 0], F[fi, 1], F[fi, 2] = c, a, d
-        F[gi, 0], F[gi, 1], F[gi, 2] = d, b, c
-        grid = _grid_add(fi, F, P, grid)
-        grid = _grid_add(gi, F, P, grid)
-        # the vertex-face lists: d gains fi, c gains gi (b and a keep stale entries)
-        for w, h in ((d, fi), (c, gi)):
-            u = used[0]
-            if u == vf.shape[0]:
-                return nflip, grid  # the node pool is spent: stop flipping
-            vf[u] = h
-            vn[u] = -1
-            vn[vtail[w]] = u
-            vtail[w] = u
-            used[0] = u + 1
-        del he[ka]
-        del he[kb]
-        he[c * nv + a] = fi
-        he[a * nv + d] = fi
-        he[d * nv + c] = fi
-        he[d * nv + b] = gi
-        he[b * nv + c] = gi
-        he[c * nv + d] = gi
-        nflip += 1
-        stack.append((min(c, a), max(c, a)))
-        stack.append((min(a, d), max(a, d)))
-        stack.append((min(d, b), max(d, b)))
-        stack.append((min(b, c), max(b, c)))
-    return nflip, grid
-
-
-@numba.njit(cache=True)
-def _reflip(P, F, frozen, scale, lo, g, dims):
-    """Step 4's flips of the whole mesh (P, F), in place (after :func:`_split_in`)."""
-    falive = np.ones(F.shape[0], np.bool_)
-    vhead, vtail, vf, vn, used = _vertex_faces(F, falive, P.shape[0])
-    grid = _new_grid(F, P, lo, g, dims)
-    seen = np.zeros(F.shape[0] + 1, np.int64)
-    return _flips(P, F, falive, frozen, vhead, vtail, vf, vn, used, seen, scale, grid)[0]
 
 
 class Prepared(NamedTuple):

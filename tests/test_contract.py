@@ -21,8 +21,9 @@ from test_refine import DATA, headsq_closed, random_field, topology
 
 import isojax
 from isojax import _facetmerge
-from isojax._contract import _reflip, contract
+from isojax._contract import contract
 from isojax._embed import crossing_faces
+from isojax._flip import _reflip
 
 
 def _check_exact(mesh, pd, exact):
