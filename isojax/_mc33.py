@@ -84,31 +84,36 @@ def tunnel(corners: np.ndarray) -> np.ndarray:
 
 def _gradient(f: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Gradient of the trilinear interpolant of one cube's (8,) corners at local point p."""
-    g = np.zeros(3)
-    for n, (i, j, k) in enumerate(OFFSETS):
-        w = np.array([p[0] if i else 1 - p[0], p[1] if j else 1 - p[1], p[2] if k else 1 - p[2]])
-        s = np.array([1.0 if i else -1.0, 1.0 if j else -1.0, 1.0 if k else -1.0])
-        g += f[n] * s * np.array([w[1] * w[2], w[0] * w[2], w[0] * w[1]])
-    return g
+    w = np.where(OFFSETS, p, 1.0 - p)  # (8, 3): each corner's weight factors
+    d = np.stack([w[:, 1] * w[:, 2], w[:, 0] * w[:, 2], w[:, 0] * w[:, 1]], axis=1)
+    return f @ (d * np.where(OFFSETS, 1.0, -1.0))
 
 
-def _by_cube(cubes, verts, faces, shape):
-    """Per cube (rows of ``cubes``): the faces whose centroid lies in it, as slices of an order."""
-    key = np.ravel_multi_index(tuple(cubes.T), tuple(shape))
+def _face_keys(verts, faces, shape):
+    """The cube of each face's centroid, as an index into the cubes of ``shape``."""
     cen = np.floor(verts[faces].mean(axis=1)).astype(np.int64)
-    fkey = np.ravel_multi_index(tuple(np.clip(cen, 0, shape - 1).T), tuple(shape))
-    order = np.argsort(fkey, kind="stable")
+    return np.ravel_multi_index(tuple(np.clip(cen, 0, shape - 1).T), tuple(shape))
+
+
+def _by_cube(cubes, fkey, shape):
+    """Per cube (rows of ``cubes``): the faces whose centroid lies in it (``fkey``:
+    :func:`_face_keys`), as slices of an order of those faces."""
+    key = np.ravel_multi_index(tuple(cubes.T), tuple(shape))
+    mark = np.zeros(int(np.prod(shape)), bool)
+    mark[key] = True
+    sel = np.flatnonzero(mark[fkey])
+    order = sel[np.argsort(fkey[sel], kind="stable")]
     lo = np.searchsorted(fkey[order], key)
     hi = np.searchsorted(fkey[order], key, side="right")
     return order, lo, hi
 
 
-def _caps(corners, cubes, verts, faces, shape):
+def _caps(corners, cubes, verts, faces, fkey, shape):
     """Per false case-4 tunnel: (the cube, its six faces' rows, the two caps that replace
     them)."""
     false = ~tunnel(corners)
     cubes, corners = cubes[false], corners[false]
-    order, lo, hi = _by_cube(cubes, verts, faces, shape)
+    order, lo, hi = _by_cube(cubes, fkey, shape)
     out = []
     for q in np.flatnonzero(hi - lo == 6):  # a tunnel band (two caps are two faces: right)
         band = order[lo[q] : hi[q]]
@@ -200,13 +205,13 @@ def _sweep(corners):
     return disks, np.array([len(set(r)) for r in roots.tolist()], np.int64) - 1
 
 
-def _tubes(disks, pieces, cubes, verts, faces, shape):
+def _tubes(disks, pieces, cubes, verts, faces, fkey, shape):
     """Per cube with an ambiguous face that holds one tunnel (one piece, Euler characteristic
     0, by :func:`_sweep`) where skimage made two disks: (the cube, their faces' rows, the band
     that joins them); and the cubes where no band is embedded (left as two disks)."""
     one = (pieces == 1) & (disks == 0)
     cubes = cubes[one]
-    order, lo, hi = _by_cube(cubes, verts, faces, shape)
+    order, lo, hi = _by_cube(cubes, fkey, shape)
     out = []
     unembedded = []
     for q in range(cubes.shape[0]):
@@ -252,7 +257,7 @@ def _embedded_band(a, b, verts, cube):
     return best
 
 
-def _mismatched(disks, pieces, cubes, verts, faces, shape):
+def _mismatched(disks, pieces, cubes, verts, faces, fkey, shape):
     """(k, 3): the cubes whose triangles are not the interpolant's pieces, as many and of the
     same Euler characteristic as :func:`_sweep` finds (``disks``, ``pieces``)."""
     from scipy.sparse import coo_matrix
@@ -261,7 +266,7 @@ def _mismatched(disks, pieces, cubes, verts, faces, shape):
     m = cubes.shape[0]
     if m == 0:
         return np.zeros((0, 3), np.int64)
-    order, lo, hi = _by_cube(cubes, verts, faces, shape)
+    order, lo, hi = _by_cube(cubes, fkey, shape)
     cube = np.repeat(np.arange(m), hi - lo)  # per face of a checked cube: its row
     f = faces[np.concatenate([order[a:b] for a, b in zip(lo, hi, strict=True)])]
     nv = verts.shape[0]
@@ -294,6 +299,7 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     """
     corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
     shape = np.array(vals.shape, np.int64)
+    fkey = _face_keys(verts, faces, shape)
     four = opposite_pair(corners)
     ambiguous = ambiguous_faces(corners).any(axis=1)
     checked = four | ambiguous
@@ -307,14 +313,16 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     cubes_fixed = []  # (cube, rows dropped, faces added)
     wrong = []
     if four.any():
-        cubes_fixed += _caps(corners[four], cubes[four], verts, faces, shape)
+        cubes_fixed += _caps(corners[four], cubes[four], verts, faces, fkey, shape)
     pick = (ambiguous & ~four)[checked]
     if pick.any():
-        tubes, wrong = _tubes(disks[pick], pieces[pick], cubes[checked][pick], verts, faces, shape)
+        tubes, wrong = _tubes(
+            disks[pick], pieces[pick], cubes[checked][pick], verts, faces, fkey, shape
+        )
         cubes_fixed += tubes
 
-    def result(out, fixed):
-        bad = _mismatched(disks, pieces, cubes[checked], verts, out, shape)
+    def result(out, fixed, okey):
+        bad = _mismatched(disks, pieces, cubes[checked], verts, out, okey, shape)
         w = np.array(wrong, np.int64).reshape(-1, 3)
         return out, len(fixed), np.unique(np.concatenate([w, bad]), axis=0)
 
@@ -325,12 +333,13 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
             keep[rows] = False
         new = np.array([t for *_, tris in cubes_fixed for t in tris], faces.dtype).reshape(-1, 3)
         out = np.concatenate([faces[keep], new])
+        okey = np.concatenate([fkey[keep], _face_keys(verts, new, shape)])
         e = np.sort(out[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         key = e[:, 0] * (verts.shape[0] + 1) + e[:, 1]
         uniq, count = np.unique(key, return_counts=True)
         bad = set(uniq[count > 2].tolist())
         if not bad:
-            return result(out, cubes_fixed)
+            return result(out, cubes_fixed, okey)
         # leave as skimage made them the cubes whose new faces make such an edge
         kept = []
         for item in cubes_fixed:
@@ -343,9 +352,9 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
             else:
                 kept.append(item)
         if len(kept) == len(cubes_fixed):  # the edges were skimage's own: none of ours
-            return result(out, cubes_fixed)
+            return result(out, cubes_fixed, okey)
         cubes_fixed = kept
-    return result(faces, [])
+    return result(faces, [], fkey)
 
 
 # --------------------------------------------------------------------------- local refinement
