@@ -236,10 +236,11 @@ def test_flips_raise_the_smallest_angle_into_flat_pairs_only(b, c, d, flips):
 def test_ct_bunny_default_mesh_has_the_exact_components(tmp_path, monkeypatch):
     """The CT bunny closed at 1000.5 (1,265 components, chi 2,150), r = 0.012: the default mesh
     is certified: closed, embedded, every sample used, of the exact topology, and TetGen fills it
-    (``-p``, ``-pqY`` and ``-pq``); the repaired restricted Delaunay mesh (negative control) loses
-    hundreds of components. TetGen's ``-pq`` stops on about half of such meshes for another
-    reason (needles between extra vertices, docs/design.md §7: keys 0, 2 and 3 here, the guard
-    on or off), so the key is one where the guard's second rule decides it: 1."""
+    (``-p``, ``-pqY`` and ``tetrahedralize()``: ``-pq`` with at most 100,000 Steiner points); the
+    repaired restricted Delaunay mesh (negative control) loses hundreds of components. TetGen's
+    ``-pq`` stops on about half of such meshes for another reason (needles between extra
+    vertices, docs/design.md §7: keys 0, 2 and 3 here, the guard on or off), so the key is one
+    where the guard's second rule decides it: 1."""
     nrrd = pytest.importorskip("nrrd")
     path = DATA / "bunny_ct_half.nrrd"
     if not path.exists():
