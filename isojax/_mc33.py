@@ -299,10 +299,12 @@ def fix(vals: np.ndarray, cubes: np.ndarray, verts: np.ndarray, faces: np.ndarra
     """
     corners = vals[tuple((cubes[:, None, :] + OFFSETS[None]).transpose(2, 0, 1))]
     shape = np.array(vals.shape, np.int64)
-    fkey = _face_keys(verts, faces, shape)
     four = opposite_pair(corners)
     ambiguous = ambiguous_faces(corners).any(axis=1)
     checked = four | ambiguous
+    if not checked.any():  # no cube of case 4 or with an ambiguous face: nothing to judge
+        return faces, 0, np.zeros((0, 3), np.int64)
+    fkey = _face_keys(verts, faces, shape)
     # a face saddle exactly on the level (integer data) has no topology: judged as just below
     # the level, where the side above joins, as skimage joins it (its test_face at a tie) and
     # isojax.surface_topology counts it
